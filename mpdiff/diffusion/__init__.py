@@ -1,0 +1,1 @@
+"""Diffusion maths: EDM preconditioning, sigma densities, schedules and samplers (karras), and DDPM (ddpm)."""
