@@ -1,7 +1,7 @@
 """mpdiff: Movement Primitive Diffusion and its baselines for smooth, data-efficient imitation learning."""
 
 from mpdiff.errors import InputError
-# registry added below
+from mpdiff.policies.registry import make_policy
 from mpdiff.prodmp import ProDMP
 
 __all__ = ["InputError", "ProDMP", "make_policy"]

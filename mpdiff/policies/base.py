@@ -1,0 +1,211 @@
+"""What every policy shares: the config fields of the windows and optimiser, argument checks, and `Policy`.
+
+A policy works in normalised units. Its training batch is one dict of tensors cut from a window of
+t_obs + t_pred - 1 steps (reference-mpd.md §3.4):
+
+    obs       (B, t_obs, O)             observation features, oldest first (times t - t_obs + 1 .. t)
+    action    (B, t_obs - 1 + t_pred, D) commanded actions at the same window steps: the last t_pred are the
+                                        targets a_t .. a_{t + t_pred - 1}; predict-past policies use all of them
+    init_pos  (B, D)                    the previous commanded action a_{t-1} (MPD's initial position)
+    init_vel  (B, D)                    its backward finite-difference velocity, units per second
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor, nn
+
+from mpdiff.nets.groups import decay_groups
+
+BATCH_KEYS = ("obs", "action", "init_pos", "init_vel")
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """Training hyperparameters that belong to a policy (reference-mpd.md §3.3); train.py reads them."""
+
+    lr: float = 1e-4  # AdamW peak learning rate
+    betas: tuple[float, float] = (0.95, 0.999)
+    eps: float = 1e-8
+    weight_decay: float = 1e-3  # on Linear / attention / conv weights of the model
+    encoder_weight_decay: float = 1e-6  # on the observation encoder's weights
+    warmup_steps: int = 500  # linear warm-up, then cosine decay to 0
+    ema_max_decay: float = 0.999  # EMA decay at step k: min(ema_max_decay, 1 - (1 + k)^-ema_power)
+    ema_power: float = 0.75
+    batch_size: int = 256
+
+    def __post_init__(self) -> None:
+        if not self.lr > 0:
+            raise ValueError(f"optim.lr must be > 0, got {self.lr}")
+        if not all(0.0 <= b < 1.0 for b in self.betas):
+            raise ValueError(f"optim.betas must lie in [0, 1), got {self.betas}")
+        if self.warmup_steps < 0 or self.batch_size < 1:
+            raise ValueError("optim.warmup_steps must be >= 0 and optim.batch_size >= 1")
+        if not 0.0 <= self.ema_max_decay < 1.0:
+            raise ValueError(f"optim.ema_max_decay must be in [0, 1), got {self.ema_max_decay}")
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Fields shared by all policies. obs_dim and action_dim come from the data."""
+
+    obs_dim: int = 0  # O, observation features per step
+    action_dim: int = 0  # D, action DoF
+    t_obs: int = 3  # observation steps
+    t_pred: int = 12  # predicted steps per chunk
+    t_act: int = 12  # executed steps per chunk before re-planning
+    dt: float = 0.1  # control period, s
+    predict_past: bool = False  # also denoise the t_obs - 1 past actions (the baselines)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+
+    def __post_init__(self) -> None:
+        if self.obs_dim < 1 or self.action_dim < 1:
+            raise ValueError(f"obs_dim and action_dim must be >= 1, got {self.obs_dim} and {self.action_dim}")
+        if self.t_obs < 1 or self.t_pred < 1:
+            raise ValueError(f"t_obs and t_pred must be >= 1, got {self.t_obs} and {self.t_pred}")
+        if not 1 <= self.t_act <= self.t_pred:
+            raise ValueError(f"t_act must be in [1, t_pred={self.t_pred}], got {self.t_act}")
+        if not self.dt > 0:
+            raise ValueError(f"dt must be > 0, got {self.dt}")
+
+    @property
+    def horizon(self) -> int:
+        """Action steps the network denoises: t_pred, plus t_obs - 1 past steps when predict_past."""
+        return self.t_pred + (self.t_obs - 1 if self.predict_past else 0)
+
+    @property
+    def window(self) -> int:
+        """Steps of a training window, t_obs + t_pred - 1."""
+        return self.t_obs + self.t_pred - 1
+
+
+def dense_times(t_pred: int, dt: float, dt_out: float) -> Tensor:
+    """(K,) float64 times k dt_out, k = 1 .. K, covering the chunk's horizon (0, t_pred dt] in s."""
+    if not 0 < dt_out <= dt:
+        raise ValueError(f"dt_out must be in (0, dt={dt}] s, got {dt_out}")
+    count = int(t_pred * dt / dt_out + 1e-9)
+    return dt_out * torch.arange(1, count + 1, dtype=torch.float64)
+
+
+def interpolate_linear(chunk: Tensor, init_pos: Tensor, dt: float, times: Tensor) -> Tensor:
+    """Piecewise-linear resampling of a chunk (the baselines' high-rate execution, reference-mpd.md §1.8).
+
+    The chunk (B, T, D) holds the actions at dt, 2 dt, ..., T dt; init_pos (B, D) is the setpoint at 0.
+    times (K,) in s within [0, T dt]. Returns (B, K, D)."""
+    knots = torch.cat([init_pos[:, None], chunk], dim=1)  # (B, T + 1, D) at 0, dt, ..., T dt
+    pos = (times / dt).clamp(0, chunk.shape[1])
+    lo = pos.floor().long().clamp(max=chunk.shape[1] - 1)
+    frac = (pos - lo).to(chunk.dtype)[None, :, None]
+    return knots[:, lo] + frac * (knots[:, lo + 1] - knots[:, lo])
+
+
+class Policy(nn.Module):
+    """A diffusion policy: `compute_loss` for training, `predict` for a chunk of actions (normalised units).
+
+    Subclasses set `self.encoder` (observation encoder) and implement `_loss` and `_sample`."""
+
+    config: PolicyConfig
+    encoder: nn.Module
+
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__()
+        self.config = config
+
+    # -- checks ---------------------------------------------------------------------------------------------
+
+    def _check(self, name: str, x: Tensor, shape: tuple, text: str) -> None:
+        if not isinstance(x, Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor of shape {text}, got {type(x).__name__}")
+        if not x.is_floating_point():
+            raise ValueError(f"{name} must be a floating-point tensor of shape {text}, got dtype {x.dtype}")
+        if tuple(x.shape) != shape:
+            raise ValueError(f"{name} must have shape {text} = {shape}, got {tuple(x.shape)}")
+
+    def _check_inputs(self, obs: Tensor, init_pos: Tensor, init_vel: Tensor) -> int:
+        c = self.config
+        batch = obs.shape[0] if isinstance(obs, Tensor) and obs.dim() == 3 else -1
+        self._check("obs", obs, (batch, c.t_obs, c.obs_dim), f"(B, t_obs={c.t_obs}, O={c.obs_dim})")
+        self._check("init_pos", init_pos, (batch, c.action_dim), f"(B, D={c.action_dim})")
+        self._check("init_vel", init_vel, (batch, c.action_dim), f"(B, D={c.action_dim})")
+        return batch
+
+    def _check_batch(self, batch: dict[str, Tensor]) -> int:
+        missing = [k for k in BATCH_KEYS if k not in batch]
+        if missing:
+            raise ValueError(f"batch is missing key(s) {missing}; expected {list(BATCH_KEYS)}")
+        size = self._check_inputs(batch["obs"], batch["init_pos"], batch["init_vel"])
+        c = self.config
+        self._check("batch['action']", batch["action"], (size, c.window, c.action_dim),
+                    f"(B, t_obs - 1 + t_pred={c.window}, D={c.action_dim})")
+        return size
+
+    # -- training and inference -----------------------------------------------------------------------------
+
+    def compute_loss(self, batch: dict[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
+        """Mean training loss of a batch (keys and shapes in this module's docstring): a scalar tensor.
+
+        `generator` fixes the noise levels and noise of this step."""
+        self._check_batch(batch)
+        return self._loss(batch, generator)
+
+    def predict(
+        self,
+        obs: Tensor,
+        init_pos: Tensor,
+        init_vel: Tensor,
+        *,
+        dt_out: float | None = None,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """Sample the next chunk of actions (normalised units), without dropout whatever the module's mode.
+
+        Args:
+            obs: (B, t_obs, O), oldest first.
+            init_pos: (B, D) the previous commanded action; init_vel: (B, D) its velocity per second.
+            dt_out: None for the chunk at the control rate; else the same horizon sampled every dt_out seconds
+                (MPD re-decodes its ProDMP, the others interpolate linearly).
+            generator: fixes the initial noise (and any sampler noise).
+        Returns:
+            (B, t_pred, D) actions at dt, ..., t_pred dt, or (B, K, D) at dt_out, ..., K dt_out.
+        """
+        self._check_inputs(obs, init_pos, init_vel)
+        times = None if dt_out is None else dense_times(self.config.t_pred, self.config.dt, dt_out)
+        with torch.inference_mode(), _eval_mode(self):
+            return self._sample(obs, init_pos, init_vel, times, generator)
+
+    def param_groups(self) -> list[dict]:
+        """AdamW groups: the model's decay rule (nets/groups.py) at optim.weight_decay, the encoder's at
+        optim.encoder_weight_decay."""
+        o = self.config.optim
+        encoder_ids = {id(p) for p in self.encoder.parameters()}
+        model = [{**g, "params": [p for p in g["params"] if id(p) not in encoder_ids]}
+                 for g in decay_groups(self, o.weight_decay)]
+        return [g for g in model + decay_groups(self.encoder, o.encoder_weight_decay) if g["params"]]
+
+    def _loss(self, batch: dict[str, Tensor], generator: torch.Generator | None) -> Tensor:
+        raise NotImplementedError
+
+    def _sample(self, obs: Tensor, init_pos: Tensor, init_vel: Tensor, times: Tensor | None,
+                generator: torch.Generator | None) -> Tensor:
+        raise NotImplementedError
+
+    def _noise(self, shape: tuple[int, ...], like: Tensor, generator: torch.Generator | None) -> Tensor:
+        return torch.randn(shape, generator=generator, device=like.device, dtype=like.dtype)
+
+    def extra_repr(self) -> str:
+        return f"config={self.config}"
+
+
+@contextlib.contextmanager
+def _eval_mode(module: nn.Module) -> Iterator[None]:
+    """Evaluate with dropout off, then restore the module's training flag."""
+    was_training = module.training
+    module.eval()
+    try:
+        yield
+    finally:
+        module.train(was_training)

@@ -1,0 +1,79 @@
+"""BESO (Reuss et al. 2023) as the MPD paper's baseline configures it (reference-mpd.md §4.1).
+
+EDM preconditioning D(x; sigma) = c_skip x + c_out F(c_in x, c_noise, obs), with F the causal transformer and a
+linear head on every action token; the t_obs - 1 past actions are denoised too, and the last t_pred are returned.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from mpdiff.diffusion.karras import append_dims, get_sampler, karras_scalings, rand_log_logistic
+from mpdiff.nets.encoders import StateTokens
+from mpdiff.nets.transformer import CausalTransformer, TransformerConfig
+from mpdiff.policies.base import OptimConfig, Policy, PolicyConfig, interpolate_linear
+from mpdiff.policies.mpd import DiffusionConfig
+
+LOSS_WEIGHTINGS = ("none", "edm")
+
+
+@dataclass(frozen=True)
+class BESOConfig(PolicyConfig):
+    """BESO; defaults are the authors' baseline configuration (reference-mpd.md §3.3, §4.1)."""
+
+    predict_past: bool = True
+    diffusion: DiffusionConfig = field(default_factory=lambda: DiffusionConfig(num_steps=5))
+    loss_weighting: str = "none"  # none: MSE of D (the MPD authors' code); edm: lambda = 1 / c_out^2 (EDM, BESO)
+    net: TransformerConfig = field(default_factory=TransformerConfig)
+    optim: OptimConfig = field(
+        default_factory=lambda: OptimConfig(betas=(0.9, 0.95), warmup_steps=1000, ema_max_decay=0.9999))
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.loss_weighting not in LOSS_WEIGHTINGS:
+            raise ValueError(f"loss_weighting must be one of {LOSS_WEIGHTINGS}, got {self.loss_weighting!r}")
+
+
+class BESOPolicy(Policy):
+    """BESO: score-based diffusion directly on the action chunk."""
+
+    config: BESOConfig
+
+    def __init__(self, config: BESOConfig) -> None:
+        super().__init__(config)
+        c = config
+        self.encoder = StateTokens(c.obs_dim, c.t_obs)
+        self.net = CausalTransformer(c.net, c.action_dim, self.encoder.out_dim, c.t_obs, c.horizon, c.action_dim,
+                                     readout="all", memory_mask=c.predict_past)
+
+    def denoise(self, x: Tensor, sigma: Tensor, state: Tensor) -> Tensor:
+        """D(x; sigma) for x (B, H, D), sigma (B,), state (B, t_obs, O') -> (B, H, D)."""
+        c_skip, c_out, c_in, c_noise = (append_dims(c, x.dim()) for c in
+                                        karras_scalings(sigma, self.config.diffusion.sigma_data))
+        return c_skip * x + c_out * self.net(c_in * x, c_noise.flatten(), state)
+
+    def _loss(self, batch: dict[str, Tensor], generator: torch.Generator | None) -> Tensor:
+        d = self.config.diffusion
+        target = batch["action"][:, -self.config.horizon:]
+        sigma = rand_log_logistic((target.shape[0],), d.loc, d.scale, d.sigma_min, d.sigma_max,
+                                  generator=generator, device=target.device, dtype=target.dtype)
+        x = target + append_dims(sigma, 3) * self._noise(target.shape, target, generator)
+        err = (self.denoise(x, sigma, self.encoder(batch["obs"])) - target) ** 2
+        if self.config.loss_weighting == "edm":
+            _, c_out, _, _ = karras_scalings(sigma, d.sigma_data)
+            err = err / append_dims(c_out, 3) ** 2
+        return err.mean()
+
+    def _sample(self, obs: Tensor, init_pos: Tensor, init_vel: Tensor, times: Tensor | None,
+                generator: torch.Generator | None) -> Tensor:
+        c, d = self.config, self.config.diffusion
+        state = self.encoder(obs)
+        sigmas = d.sigmas()
+        x = self._noise((obs.shape[0], c.horizon, c.action_dim), obs, generator) * sigmas[0].item()
+        kwargs = {"generator": generator} if d.sampler != "dpmpp_2m" else {}
+        x = get_sampler(d.sampler)(lambda x, sigma: self.denoise(x, sigma, state), x, sigmas, **kwargs)
+        chunk = x[:, -c.t_pred:]
+        return chunk if times is None else interpolate_linear(chunk, init_pos, c.dt, times.to(chunk))

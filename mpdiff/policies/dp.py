@@ -1,0 +1,118 @@
+"""Diffusion Policy (Chi et al. 2023) baselines as the MPD paper configures them (reference-mpd.md §4.2, §4.3):
+discrete-time DDPM with epsilon prediction, on a causal transformer (DP-T) or a 1-D conditional U-Net (DP-C).
+Both denoise the t_obs - 1 past actions too and return the last t_pred.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from mpdiff.diffusion.ddpm import DDPMSchedule, sample_ddim, sample_ddpm
+from mpdiff.nets.encoders import FlattenHistory, StateTokens
+from mpdiff.nets.transformer import CausalTransformer, TransformerConfig
+from mpdiff.nets.unet1d import ConditionalUnet1D, UNetConfig
+from mpdiff.policies.base import OptimConfig, Policy, PolicyConfig, interpolate_linear
+
+SAMPLERS = ("ddpm", "ddim")
+
+
+@dataclass(frozen=True)
+class DDPMConfig:
+    """The discrete-time noise process (reference-mpd.md §4.2)."""
+
+    num_train_steps: int = 100
+    num_steps: int = 5  # inference steps ("leading" spacing: 80, 60, 40, 20, 0)
+    sampler: str = "ddpm"  # ddpm (ancestral, the reference) | ddim (deterministic)
+    clip_sample: float | None = 1.0  # clip the predicted x0 to [-c, c]; None disables
+
+    def __post_init__(self) -> None:
+        if self.sampler not in SAMPLERS:
+            raise ValueError(f"ddpm.sampler must be one of {SAMPLERS}, got {self.sampler!r}")
+        if not 1 <= self.num_steps <= self.num_train_steps:
+            raise ValueError(f"ddpm.num_steps must be in [1, num_train_steps={self.num_train_steps}]")
+
+
+@dataclass(frozen=True)
+class DPTConfig(PolicyConfig):
+    """DP-T, Diffusion Policy with the causal transformer (reference-mpd.md §3.3, §4.2)."""
+
+    predict_past: bool = True
+    ddpm: DDPMConfig = field(default_factory=DDPMConfig)
+    net: TransformerConfig = field(default_factory=TransformerConfig)
+    optim: OptimConfig = field(
+        default_factory=lambda: OptimConfig(betas=(0.9, 0.95), warmup_steps=1000, ema_max_decay=0.9999))
+
+
+@dataclass(frozen=True)
+class DPCConfig(PolicyConfig):
+    """DP-C, Diffusion Policy with the 1-D conditional U-Net (reference-mpd.md §3.3, §4.3). The reference uses
+    t_pred = t_act = 10 for the U-Net's sake; here the horizon is padded instead, so t_pred stays 12."""
+
+    predict_past: bool = True
+    ddpm: DDPMConfig = field(default_factory=lambda: DDPMConfig(num_steps=10))
+    net: UNetConfig = field(default_factory=UNetConfig)
+    optim: OptimConfig = field(
+        default_factory=lambda: OptimConfig(weight_decay=1e-6, warmup_steps=500, ema_max_decay=0.9999))
+
+
+class DiffusionPolicy(Policy):
+    """Epsilon-prediction DDPM on the action chunk; `self.eps(x_t, t, state)` is the network."""
+
+    config: DPTConfig | DPCConfig
+
+    def __init__(self, config: DPTConfig | DPCConfig) -> None:
+        super().__init__(config)
+        self.schedule = DDPMSchedule(config.ddpm.num_train_steps)
+
+    def eps(self, x: Tensor, t: Tensor, state: Tensor) -> Tensor:
+        raise NotImplementedError
+
+    def _loss(self, batch: dict[str, Tensor], generator: torch.Generator | None) -> Tensor:
+        target = batch["action"][:, -self.config.horizon:]
+        t = torch.randint(0, self.schedule.num_train_steps, (target.shape[0],), generator=generator,
+                          device=target.device)
+        noise = self._noise(target.shape, target, generator)
+        x_t = self.schedule.add_noise(target, noise, t)
+        return F.mse_loss(self.eps(x_t, t, self.encoder(batch["obs"])), noise)
+
+    def _sample(self, obs: Tensor, init_pos: Tensor, init_vel: Tensor, times: Tensor | None,
+                generator: torch.Generator | None) -> Tensor:
+        c, d = self.config, self.config.ddpm
+        state = self.encoder(obs)
+        x = self._noise((obs.shape[0], c.horizon, c.action_dim), obs, generator)
+        sampler = sample_ddpm if d.sampler == "ddpm" else sample_ddim
+        x = sampler(lambda x, t: self.eps(x, t, state), x, self.schedule, d.num_steps, clip_sample=d.clip_sample,
+                    generator=generator)
+        chunk = x[:, -c.t_pred:]
+        return chunk if times is None else interpolate_linear(chunk, init_pos, c.dt, times.to(chunk))
+
+
+class DPTPolicy(DiffusionPolicy):
+    """DP-T: the integer DDPM step goes straight into the sinusoidal embedding (Absolute scaling, §2.2)."""
+
+    def __init__(self, config: DPTConfig) -> None:
+        super().__init__(config)
+        c = config
+        self.encoder = StateTokens(c.obs_dim, c.t_obs)
+        self.net = CausalTransformer(c.net, c.action_dim, self.encoder.out_dim, c.t_obs, c.horizon, c.action_dim,
+                                     readout="all", memory_mask=c.predict_past)
+
+    def eps(self, x: Tensor, t: Tensor, state: Tensor) -> Tensor:
+        return self.net(x, t.to(x.dtype), state)
+
+
+class DPCPolicy(DiffusionPolicy):
+    """DP-C: FiLM-conditioned U-Net on [step embedding, flattened observation history]."""
+
+    def __init__(self, config: DPCConfig) -> None:
+        super().__init__(config)
+        c = config
+        self.encoder = FlattenHistory(c.obs_dim, c.t_obs)
+        self.net = ConditionalUnet1D(c.net, c.action_dim, self.encoder.out_dim)
+
+    def eps(self, x: Tensor, t: Tensor, state: Tensor) -> Tensor:
+        return self.net(x, t.to(x.dtype), state)

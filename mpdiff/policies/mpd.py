@@ -1,0 +1,139 @@
+"""Movement Primitive Diffusion (paper Sec. III; reference-mpd.md §2-3).
+
+The denoiser D(x; sigma) = decode(F(c_in x, c_noise, obs), init_pos, init_vel) with c_skip = 0 and c_out = 1: the
+transformer outputs ProDMP parameters, and every denoised estimate is a ProDMP trajectory that starts exactly
+at the previous commanded action with its velocity. Training regresses the decoded trajectory onto the
+demonstrated chunk (plain MSE); sampling follows the probability-flow ODE from sigma_max, and the final
+chunk is the ProDMP of the last denoiser call, so it can be re-decoded at any rate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from mpdiff.diffusion.karras import append_dims, get_sampler, get_sigmas, rand_log_logistic, trajectory_scalings
+from mpdiff.nets.encoders import StateTokens
+from mpdiff.nets.transformer import CausalTransformer, TransformerConfig
+from mpdiff.policies.base import Policy, PolicyConfig
+from mpdiff.prodmp import ProDMP
+
+
+@dataclass(frozen=True)
+class ProDMPConfig:
+    """ProDMP settings (reference-mpd.md §1.9); tau = tau_factor * t_pred * dt."""
+
+    num_basis: int = 3  # N weights per DoF (obstacle avoidance: 12)
+    basis_bandwidth_factor: float = 9.0
+    alpha: float = 10.0
+    alpha_phase: float = 1.0
+    tau_factor: float = 1.0
+    num_basis_outside: int = 0
+    relative_goal: bool = True
+    weights_scale: float = 1.0
+    goal_scale: float = 1.0
+    auto_scale_basis: bool = False  # normalise each basis column to peak 1 (see ProDMP)
+
+
+@dataclass(frozen=True)
+class DiffusionConfig:
+    """Score-based diffusion in sigma (EDM); normalised action units (reference-mpd.md §3)."""
+
+    sigma_data: float = 0.5
+    sigma_min: float = 0.05
+    sigma_max: float = 10.0
+    loc: float = 0.5  # truncated log-logistic training density of sigma: location of ln sigma
+    scale: float = 0.5  # ... and its scale
+    num_steps: int = 3  # denoiser calls of the Euler sampler (Heun: 2 num_steps - 1)
+    sampler: str = "euler"  # euler | heun | dpmpp_2m
+    schedule: str = "exponential"  # exponential | karras
+
+    def __post_init__(self) -> None:
+        if not 0 < self.sigma_min < self.sigma_max:
+            raise ValueError(f"diffusion needs 0 < sigma_min < sigma_max, got {self.sigma_min}, {self.sigma_max}")
+        if not self.sigma_data > 0 or not self.scale > 0:
+            raise ValueError("diffusion.sigma_data and diffusion.scale must be > 0")
+        if self.num_steps < 1:
+            raise ValueError(f"diffusion.num_steps must be >= 1, got {self.num_steps}")
+        get_sampler(self.sampler)
+        get_sigmas(self.schedule, 1, self.sigma_min, self.sigma_max)
+
+    def sigmas(self) -> Tensor:
+        """(num_steps + 1,) float64 noise levels, sigma_max .. sigma_min, 0."""
+        return get_sigmas(self.schedule, self.num_steps, self.sigma_min, self.sigma_max)
+
+
+@dataclass(frozen=True)
+class MPDConfig(PolicyConfig):
+    """Movement Primitive Diffusion; defaults are the paper's (reference-mpd.md §3.3, §10)."""
+
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    prodmp: ProDMPConfig = field(default_factory=ProDMPConfig)
+    net: TransformerConfig = field(default_factory=TransformerConfig)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.predict_past:
+            raise ValueError("predict_past is not supported by mpd: the ProDMP starts at the previous action")
+
+
+class MPDPolicy(Policy):
+    """MPD: a causal transformer whose last token is read out as ProDMP parameters (reference-mpd.md §2.1)."""
+
+    config: MPDConfig
+
+    def __init__(self, config: MPDConfig) -> None:
+        super().__init__(config)
+        c, p = config, config.prodmp
+        self.prodmp = ProDMP(
+            num_dof=c.action_dim, num_basis=p.num_basis, dt=c.dt, traj_steps=c.t_pred, alpha=p.alpha,
+            alpha_phase=p.alpha_phase, basis_bandwidth_factor=p.basis_bandwidth_factor,
+            relative_goal=p.relative_goal, tau=p.tau_factor * c.t_pred * c.dt, weights_scale=p.weights_scale,
+            goal_scale=p.goal_scale, num_basis_outside=p.num_basis_outside, auto_scale_basis=p.auto_scale_basis,
+        )
+        self.encoder = StateTokens(c.obs_dim, c.t_obs)
+        self.net = CausalTransformer(c.net, c.action_dim, self.encoder.out_dim, c.t_obs, c.t_pred,
+                                     self.prodmp.num_params, readout="last")
+
+    def denoise(self, x: Tensor, sigma: Tensor, state: Tensor, init_pos: Tensor, init_vel: Tensor,
+                times: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """D(x; sigma): x (B, t_pred, D) noisy chunk, sigma (B,), state (B, t_obs, O') encoded observations.
+
+        Returns the denoised chunk (B, T, D), decoded at `times` (default: the control grid), and the ProDMP
+        parameters (B, P)."""
+        _, _, c_in, c_noise = trajectory_scalings(sigma, self.config.diffusion.sigma_data)
+        params = self.net(append_dims(c_in, x.dim()) * x, c_noise, state)
+        return self.prodmp.decode(params, init_pos, init_vel, times=times), params
+
+    def _loss(self, batch: dict[str, Tensor], generator: torch.Generator | None) -> Tensor:
+        d, c = self.config.diffusion, self.config
+        target = batch["action"][:, -c.t_pred:]  # a_t .. a_{t + t_pred - 1}
+        sigma = rand_log_logistic((target.shape[0],), d.loc, d.scale, d.sigma_min, d.sigma_max,
+                                  generator=generator, device=target.device, dtype=target.dtype)
+        x = target + append_dims(sigma, 3) * self._noise(target.shape, target, generator)
+        denoised, _ = self.denoise(x, sigma, self.encoder(batch["obs"]), batch["init_pos"], batch["init_vel"])
+        return F.mse_loss(denoised, target)
+
+    def _sample(self, obs: Tensor, init_pos: Tensor, init_vel: Tensor, times: Tensor | None,
+                generator: torch.Generator | None) -> Tensor:
+        d, c = self.config.diffusion, self.config
+        state = self.encoder(obs)
+        sigmas = d.sigmas()
+        final_params = None
+
+        def denoise(x: Tensor, sigma: Tensor) -> Tensor:
+            nonlocal final_params
+            chunk, final_params = self.denoise(x, sigma, state, init_pos, init_vel)
+            return chunk
+
+        x = self._noise((obs.shape[0], c.t_pred, c.action_dim), obs, generator) * sigmas[0].item()
+        sampler = get_sampler(d.sampler)
+        kwargs = {"generator": generator} if d.sampler != "dpmpp_2m" else {}
+        chunk = sampler(denoise, x, sigmas, **kwargs)
+        if times is None:
+            return chunk
+        # The schedule ends at sigma = 0, where every sampler returns the last denoised estimate: that ProDMP.
+        return self.prodmp.decode(final_params, init_pos, init_vel, times=times)

@@ -1,0 +1,40 @@
+# Policy profiles. The config dataclasses' defaults are the `paper` profile: exactly the hyperparameters of the
+# authors' configurations (reference-mpd.md §3.3 and §10). The other profiles override only what they list.
+#
+# cpu: a model for 2-core machines. The transformer has 4 layers of width 128 (MPD about 1.2 M parameters
+#      against 7.4 M, see README) and the U-Net levels of 64/128/256 channels; with batch 64 a
+#      task x policy x seed run fits in well under an hour on 2 cores. Dropout 0.1: with 4x fewer weights the
+#      paper's 0.3 mostly slows learning.
+# tiny: for tests only; a few seconds of training.
+mpd:
+  paper: {}
+  cpu:
+    net: {n_layers: 4, d_model: 128, dropout_attn: 0.1}
+    optim: {batch_size: 64}
+  tiny:
+    net: {n_layers: 2, d_model: 32, n_heads: 2, dropout_attn: 0.0}
+    optim: {batch_size: 64, warmup_steps: 20, lr: 0.001}
+beso:
+  paper: {}
+  cpu:
+    net: {n_layers: 4, d_model: 128, dropout_attn: 0.1}
+    optim: {batch_size: 64}
+  tiny:
+    net: {n_layers: 2, d_model: 32, n_heads: 2, dropout_attn: 0.0}
+    optim: {batch_size: 64, warmup_steps: 20, lr: 0.001}
+dp_t:
+  paper: {}
+  cpu:
+    net: {n_layers: 4, d_model: 128, dropout_attn: 0.1}
+    optim: {batch_size: 64}
+  tiny:
+    net: {n_layers: 2, d_model: 32, n_heads: 2, dropout_attn: 0.0}
+    optim: {batch_size: 64, warmup_steps: 20, lr: 0.001}
+dp_c:
+  paper: {}
+  cpu:
+    net: {down_dims: [64, 128, 256], step_embed_dim: 64}
+    optim: {batch_size: 64}
+  tiny:
+    net: {down_dims: [16, 32, 64], step_embed_dim: 16}
+    optim: {batch_size: 64, warmup_steps: 20, lr: 0.001}
