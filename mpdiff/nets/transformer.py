@@ -44,9 +44,28 @@ class TransformerConfig:
             raise ValueError(f"net.n_cond_layers must be >= 0, got {self.n_cond_layers}")
 
 
-class Attention(nn.Module):
-    """Multi-head attention of x (B, T, E) over source (B, S, E); the causal flag or a (T, S) boolean mask
-    (True = may attend) restricts it."""
+class SelfAttention(nn.Module):
+    """Causal multi-head self-attention over x (B, T, E). With last_only, only the last token's output
+    (B, 1, E) is computed: it attends to every token, so the result is the same as the last row of the full one."""
+
+    def __init__(self, d_model: int, n_heads: int, dropout: float) -> None:
+        super().__init__()
+        self.n_heads, self.dropout = n_heads, dropout
+        self.qkv = nn.Linear(d_model, 3 * d_model)
+        self.proj = nn.Linear(d_model, d_model)
+
+    def forward(self, x: Tensor, last_only: bool = False) -> Tensor:
+        B, T, E = x.shape
+        q, k, v = self.qkv(x).view(B, T, 3, self.n_heads, E // self.n_heads).permute(2, 0, 3, 1, 4)  # (B, nh, T, hs)
+        if last_only:
+            q = q[:, :, -1:]
+        p = self.dropout if self.training else 0.0
+        y = F.scaled_dot_product_attention(q, k, v, dropout_p=p, is_causal=not last_only)
+        return self.proj(y.transpose(1, 2).reshape(B, q.shape[2], E))  # (B, nh, T, hs) -> (B, T, E)
+
+
+class CrossAttention(nn.Module):
+    """Multi-head attention of x (B, T, E) over memory (B, S, E); mask (T, S) boolean, True = may attend."""
 
     def __init__(self, d_model: int, n_heads: int, dropout: float) -> None:
         super().__init__()
@@ -55,14 +74,14 @@ class Attention(nn.Module):
         self.key_value = nn.Linear(d_model, 2 * d_model)
         self.proj = nn.Linear(d_model, d_model)
 
-    def forward(self, x: Tensor, source: Tensor, *, causal: bool = False, mask: Tensor | None = None) -> Tensor:
+    def forward(self, x: Tensor, memory: Tensor, mask: Tensor | None = None) -> Tensor:
         B, T, E = x.shape
-        S, nh = source.shape[1], self.n_heads
+        S, nh = memory.shape[1], self.n_heads
         q = self.query(x).view(B, T, nh, E // nh).transpose(1, 2)  # (B, nh, T, hs)
-        k, v = self.key_value(source).view(B, S, 2, nh, E // nh).permute(2, 0, 3, 1, 4)  # 2 x (B, nh, S, hs)
+        k, v = self.key_value(memory).view(B, S, 2, nh, E // nh).permute(2, 0, 3, 1, 4)  # 2 x (B, nh, S, hs)
         p = self.dropout if self.training else 0.0
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=p, is_causal=causal)
-        return self.proj(y.transpose(1, 2).reshape(B, T, E))  # (B, nh, T, hs) -> (B, T, E)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=p)
+        return self.proj(y.transpose(1, 2).reshape(B, T, E))
 
 
 class DecoderBlock(nn.Module):
@@ -72,15 +91,18 @@ class DecoderBlock(nn.Module):
         super().__init__()
         E, p = cfg.d_model, cfg.dropout_attn
         self.ln_self, self.ln_cross, self.ln_mlp = nn.LayerNorm(E), nn.LayerNorm(E), nn.LayerNorm(E)
-        self.self_attn = Attention(E, cfg.n_heads, p)
-        self.cross_attn = Attention(E, cfg.n_heads, p)
-        self.mlp = nn.Sequential(nn.Linear(E, cfg.ff_factor * E), nn.GELU(), nn.Dropout(p), nn.Linear(cfg.ff_factor * E, E))
+        self.self_attn = SelfAttention(E, cfg.n_heads, p)
+        self.cross_attn = CrossAttention(E, cfg.n_heads, p)
+        self.mlp = nn.Sequential(nn.Linear(E, cfg.ff_factor * E), nn.GELU(), nn.Dropout(p),
+                                 nn.Linear(cfg.ff_factor * E, E))
         self.drop = nn.Dropout(p)
 
-    def forward(self, x: Tensor, memory: Tensor, memory_mask: Tensor | None) -> Tensor:
-        h = self.ln_self(x)
-        x = x + self.drop(self.self_attn(h, h, causal=True))
-        x = x + self.drop(self.cross_attn(self.ln_cross(x), memory, mask=memory_mask))
+    def forward(self, x: Tensor, memory: Tensor, memory_mask: Tensor | None, last_only: bool = False) -> Tensor:
+        """x (B, T, E), memory (B, S, E) -> (B, T, E), or (B, 1, E) for the last token alone."""
+        residual = x[:, -1:] if last_only else x
+        x = residual + self.drop(self.self_attn(self.ln_self(x), last_only))
+        mask = memory_mask[-1:] if last_only and memory_mask is not None else memory_mask
+        x = x + self.drop(self.cross_attn(self.ln_cross(x), memory, mask))
         return x + self.drop(self.mlp(self.ln_mlp(x)))
 
 
@@ -148,10 +170,12 @@ class CausalTransformer(nn.Module):
         cond = torch.cat([sigma_token, self.obs_emb(obs)], dim=1) + self.cond_pos  # (B, 1 + t_obs, E)
         memory = self.cond_encoder(self.drop(cond))
         h = self.drop(self.action_emb(x) + self.action_pos)  # (B, H, E)
-        for block in self.blocks:
-            h = block(h, memory, self.memory_mask)
+        last = len(self.blocks) - 1
+        for i, block in enumerate(self.blocks):
+            # The "last" readout needs only the last token of the final layer: skip the other rows there.
+            h = block(h, memory, self.memory_mask, last_only=self.readout == "last" and i == last)
         if self.readout == "last":
-            return self.head(self.ln_f(h[:, -1]))  # (B, E) -> (B, P)
+            return self.head(self.ln_f(h[:, -1]))  # (B, 1, E) -> (B, P)
         return self.head(self.ln_f(h))
 
 

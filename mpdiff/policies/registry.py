@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from mpdiff.config import from_dict, load_preset, merge
 from mpdiff.config import dotted_to_nested as _nested
+from mpdiff.config import from_dict, load_preset, merge
 from mpdiff.errors import InputError
 from mpdiff.policies.base import Policy, PolicyConfig
 from mpdiff.policies.beso import BESOConfig, BESOPolicy

@@ -1,0 +1,79 @@
+"""Inference latency at batch 1 (design.md §5): the median and p95 of at least 200 calls after warm-up."""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+
+from mpdiff.policies.registry import make_policy
+from mpdiff.prodmp import ProDMP
+
+
+def time_calls(fn: Callable[[], object], calls: int = 200, warmup: int = 20,
+               device: torch.device | None = None) -> dict:
+    """Wall-clock time of `fn()`; CUDA work is synchronised after each call. Returns median_ms, p95_ms, calls."""
+    if calls < 1:
+        raise ValueError(f"calls must be >= 1, got {calls}")
+    sync = torch.cuda.synchronize if device is not None and device.type == "cuda" else (lambda: None)
+    for _ in range(warmup):
+        fn()
+    sync()
+    times = []
+    for _ in range(calls):
+        start = time.perf_counter()
+        fn()
+        sync()
+        times.append((time.perf_counter() - start) * 1e3)
+    times.sort()
+    return {"median_ms": statistics.median(times), "p95_ms": times[min(len(times) - 1, int(0.95 * len(times)))],
+            "calls": calls}
+
+
+def policy_latency(name: str, preset: str, obs_dim: int, action_dim: int, *, calls: int = 200, warmup: int = 20,
+                   dt_out: float | None = None, device: torch.device | None = None, seed: int = 0) -> dict:
+    """Latency of `predict` (all denoising steps, ProDMP decode or slicing, input checks) for a fresh policy
+    in eval mode. Weights are random: latency does not depend on their values."""
+    device = device or torch.device("cpu")
+    torch.manual_seed(seed)
+    policy = make_policy(name, obs_dim, action_dim, preset).to(device).eval()
+    c = policy.config
+    g = torch.Generator(device=device).manual_seed(seed)
+    obs = torch.randn(1, c.t_obs, obs_dim, device=device)
+    init_pos, init_vel = torch.randn(1, action_dim, device=device), torch.randn(1, action_dim, device=device)
+    result = time_calls(lambda: policy.predict(obs, init_pos, init_vel, dt_out=dt_out, generator=g), calls,
+                        warmup, device)
+    steps = getattr(c, "diffusion", None) or getattr(c, "ddpm", None)
+    params = sum(p.numel() for p in policy.parameters())
+    return {"what": f"{name} predict", "policy": name, "preset": preset, "steps": steps.num_steps,
+            "params": params, "dt_out": dt_out, **result}
+
+
+def prodmp_latency(*, dense_dt: float | None = None, calls: int = 200, warmup: int = 20,
+                   device: torch.device | None = None) -> dict:
+    """ProDMP decode alone at the paper's settings (D 4, N 3, dt 0.1 s, 12 steps), batch 1; with dense_dt,
+    the 1.2 s horizon at that period (1 kHz: 1200 samples). The basis is cached after the first call."""
+    device = device or torch.device("cpu")
+    mp = ProDMP(num_dof=4, num_basis=3, dt=0.1, traj_steps=12)
+    params = torch.randn(1, mp.num_params, device=device)
+    init_pos, init_vel = torch.randn(1, 4, device=device), torch.randn(1, 4, device=device)
+    times = None if dense_dt is None else dense_dt * torch.arange(1, round(1.2 / dense_dt) + 1, dtype=torch.float64)
+    result = time_calls(lambda: mp.decode(params, init_pos, init_vel, times=times), calls, warmup, device)
+    what = "ProDMP decode" if times is None else f"ProDMP dense decode ({len(times)} samples)"
+    return {"what": what, "policy": "-", "preset": "-", "steps": "-", "params": mp.num_params,
+            "dt_out": dense_dt, **result}
+
+
+def format_table(rows: list[dict], machine: dict) -> str:
+    """A plain-text table of latency rows with the machine named on top."""
+    head = (f"machine: {machine['cpu']}, {machine['cores']} cores, torch {machine['torch']} "
+            f"({machine['torch_threads']} threads), device {machine['device']}"
+            + (f" ({machine['gpu']})" if machine.get("gpu") else ""))
+    columns = f"{'what':<38} {'preset':<6} {'steps':>5} {'params':>10} {'median ms':>10} {'p95 ms':>9} {'calls':>6}"
+    lines = [head, columns]
+    for r in rows:
+        lines.append(f"{r['what']:<38} {r['preset']:<6} {r['steps']!s:>5} {r['params']:>10,} "
+                     f"{r['median_ms']:>10.3f} {r['p95_ms']:>9.3f} {r['calls']:>6}")
+    return "\n".join(lines)

@@ -1,0 +1,37 @@
+"""Typed configs: JSON round trip, unknown keys rejected by name, dotted overrides parsed by type."""
+
+import json
+
+import pytest
+
+from mpdiff.config import apply_overrides, from_dict, parse_override, to_dict
+from mpdiff.errors import InputError
+from mpdiff.policies.dp import DPCConfig
+from mpdiff.policies.mpd import MPDConfig
+
+
+def test_round_trip_through_json() -> None:
+    cfg = MPDConfig(obs_dim=3, action_dim=2)
+    again = from_dict(MPDConfig, json.loads(json.dumps(to_dict(cfg))))
+    assert again == cfg
+
+
+def test_dotted_overrides_are_typed_and_validated() -> None:
+    cfg = MPDConfig(obs_dim=3, action_dim=2)
+    key, value = parse_override("--net.d_model=128")
+    changed = apply_overrides(cfg, {key: value, "optim.betas": [0.9, 0.95], "dt": 1})
+    assert changed.net.d_model == 128 and changed.optim.betas == (0.9, 0.95) and changed.dt == 1.0
+    assert cfg.net.d_model == 256  # the original is untouched
+    with pytest.raises(InputError, match="net.d_model: expected an integer"):
+        apply_overrides(cfg, {"net.d_model": "wide"})
+    with pytest.raises(InputError, match="divisible by n_heads"):
+        apply_overrides(cfg, {"net.n_heads": 5})  # 256 is not divisible by 5
+    with pytest.raises(InputError, match="prodmp.num_basis_x: unknown option"):
+        apply_overrides(cfg, {"prodmp.num_basis_x": 3})
+    dpc = apply_overrides(DPCConfig(obs_dim=3, action_dim=2), {"net.down_dims": [16, 32], "ddpm.clip_sample": None})
+    assert dpc.net.down_dims == (16, 32) and dpc.ddpm.clip_sample is None
+
+
+def test_override_needs_key_and_value() -> None:
+    with pytest.raises(InputError, match="--section.key=value"):
+        parse_override("--net.d_model")

@@ -1,0 +1,176 @@
+"""Policies: shapes, argument checks, determinism, and that each one learns a bimodal task and samples both modes."""
+
+import math
+
+import pytest
+import torch
+
+import mpdiff
+from mpdiff.policies.base import dense_times, interpolate_linear
+
+POLICIES = ["mpd", "beso", "dp_t", "dp_c"]
+AMPLITUDE = 0.6  # lateral offset of the two ways around the obstacle, normalised units
+
+
+def bimodal_batch(size: int, t_obs: int, t_pred: int, dt: float, generator: torch.Generator) -> dict:
+    """Paths from (0, -0.6) moving up at 1 unit/s that pass an obstacle at x = 0 on the left or the right:
+    x(t) = side * A * sin(pi t / (t_pred dt))^2. The start is at rest laterally, so nothing in the observation or
+    the initial state tells the side: a policy must keep both modes."""
+    side = torch.where(torch.rand(size, generator=generator) < 0.5, -1.0, 1.0)
+    k = torch.arange(-(t_obs - 1), t_pred + 1, dtype=torch.float32)  # window steps relative to a_{t-1}
+    phase = (k.clamp(min=0) * dt / (t_pred * dt)) * math.pi
+    x = side[:, None] * AMPLITUDE * torch.sin(phase) ** 2
+    y = (-0.6 + dt * k).expand(size, -1)
+    actions = torch.stack([x, y], dim=-1)  # (B, t_obs + t_pred, 2): a_{t - t_obs} .. a_{t + t_pred - 1}
+    obs = actions[:, :t_obs] + 0.01 * torch.randn(size, t_obs, 2, generator=generator)
+    return {
+        "obs": obs,
+        "action": actions[:, 1:],  # (B, t_obs - 1 + t_pred, 2), starting at a_{t - t_obs + 1}
+        "init_pos": actions[:, t_obs - 1],  # a_{t-1}
+        "init_vel": (actions[:, t_obs - 1] - actions[:, t_obs - 2]) / dt,
+    }
+
+
+def mode_paths(t_pred: int, dt: float) -> torch.Tensor:
+    k = torch.arange(1, t_pred + 1, dtype=torch.float32)
+    x = AMPLITUDE * torch.sin(k / t_pred * math.pi) ** 2
+    y = -0.6 + dt * k
+    return torch.stack([torch.stack([-x, y], -1), torch.stack([x, y], -1)])  # (2, T, 2): left, right
+
+
+def train(policy: mpdiff.policies.base.Policy, steps: int, seed: int = 0) -> list[float]:
+    c = policy.config
+    g = torch.Generator().manual_seed(seed)
+    opt = torch.optim.AdamW(policy.param_groups(), lr=c.optim.lr, betas=c.optim.betas)
+    losses = []
+    for _ in range(steps):
+        batch = bimodal_batch(c.optim.batch_size, c.t_obs, c.t_pred, c.dt, g)
+        loss = policy.compute_loss(batch, generator=g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    return losses
+
+
+@pytest.fixture(scope="module")
+def trained() -> dict:
+    torch.manual_seed(0)
+    out = {}
+    for name in POLICIES:
+        policy = mpdiff.make_policy(name, obs_dim=2, action_dim=2, preset="tiny", overrides={"t_obs": 2})
+        out[name] = (policy, train(policy, steps=400))
+    return out
+
+
+@pytest.mark.parametrize("name", POLICIES)
+def test_learns_both_modes(trained: dict, name: str) -> None:
+    policy, losses = trained[name]
+    c = policy.config
+    assert sum(losses[-50:]) / 50 < 0.5 * sum(losses[:20]) / 20, "training loss did not fall"
+    n = 128
+    batch = bimodal_batch(n, c.t_obs, c.t_pred, c.dt, torch.Generator().manual_seed(1))
+    chunk = policy.predict(batch["obs"], batch["init_pos"], batch["init_vel"],
+                           generator=torch.Generator().manual_seed(2))
+    assert chunk.shape == (n, c.t_pred, 2)
+    modes = mode_paths(c.t_pred, c.dt)
+    rmse = ((chunk[:, None] - modes[None]) ** 2).mean(dim=(2, 3)).sqrt()  # (n, 2) to left and right
+    nearest = rmse.argmin(dim=1)
+    right_share = nearest.float().mean().item()
+    assert 0.2 < right_share < 0.8, f"{name}: {right_share:.0%} of samples go right; both modes must appear"
+    # Within 0.1 of the mode path (the amplitude is 0.6, the mean of the modes is 0.42 RMSE away).
+    assert rmse.min(dim=1).values.median() < 0.1, f"{name}: samples are far from both modes"
+
+
+@pytest.mark.parametrize("name", POLICIES)
+def test_predict_is_fixed_by_generator_and_dense_output_matches(trained: dict, name: str) -> None:
+    policy, _ = trained[name]
+    c = policy.config
+    batch = bimodal_batch(4, c.t_obs, c.t_pred, c.dt, torch.Generator().manual_seed(3))
+    args = batch["obs"], batch["init_pos"], batch["init_vel"]
+    a = policy.predict(*args, generator=torch.Generator().manual_seed(5))
+    b = policy.predict(*args, generator=torch.Generator().manual_seed(5))
+    other = policy.predict(*args, generator=torch.Generator().manual_seed(6))
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert not torch.equal(a, other)
+    dense = policy.predict(*args, dt_out=0.01, generator=torch.Generator().manual_seed(5))
+    assert dense.shape == (4, round(c.t_pred * c.dt / 0.01), 2)
+    # Every 10th dense sample is a control-rate instant: the same chunk.
+    torch.testing.assert_close(dense[:, 9::10], a, rtol=1e-5, atol=1e-5)
+
+
+def test_mpd_chunks_start_at_the_initial_state(trained: dict) -> None:
+    policy, _ = trained["mpd"]
+    c = policy.config
+    batch = bimodal_batch(8, c.t_obs, c.t_pred, c.dt, torch.Generator().manual_seed(4))
+    init_pos = batch["init_pos"] + torch.randn(8, 2) * 0.3
+    init_vel = torch.randn(8, 2)
+    dense = policy.predict(batch["obs"], init_pos, init_vel, dt_out=0.001)
+    # 1 ms after the start the ProDMP has moved by about init_vel * 1 ms.
+    torch.testing.assert_close(dense[:, 0], init_pos + init_vel * 1e-3, rtol=0, atol=2e-5)
+
+
+def test_interpolate_linear_against_hand_values() -> None:
+    chunk = torch.tensor([[[1.0], [3.0]]])  # values at 0.1 s and 0.2 s
+    init = torch.tensor([[0.0]])
+    times = dense_times(2, 0.1, 0.05)
+    out = interpolate_linear(chunk, init, 0.1, times)
+    torch.testing.assert_close(out[0, :, 0], torch.tensor([0.5, 1.0, 2.0, 3.0]))
+
+
+@pytest.mark.parametrize("name", POLICIES)
+def test_bad_shapes_raise_value_error_naming_the_argument(name: str) -> None:
+    policy = mpdiff.make_policy(name, obs_dim=3, action_dim=2, preset="tiny")
+    c = policy.config
+    obs, pos, vel = torch.zeros(1, c.t_obs, 3), torch.zeros(1, 2), torch.zeros(1, 2)
+    with pytest.raises(ValueError, match=r"obs must have shape \(B, t_obs=3, O=3\)"):
+        policy.predict(torch.zeros(1, c.t_obs, 4), pos, vel)
+    with pytest.raises(ValueError, match="init_pos"):
+        policy.predict(obs, torch.zeros(2, 2), vel)
+    with pytest.raises(ValueError, match="init_vel"):
+        policy.predict(obs, pos, torch.zeros(1, 3))
+    with pytest.raises(ValueError, match="floating-point"):
+        policy.predict(obs.long(), pos, vel)
+    with pytest.raises(ValueError, match="dt_out"):
+        policy.predict(obs, pos, vel, dt_out=0.0)
+    with pytest.raises(ValueError, match="missing key"):
+        policy.compute_loss({"obs": obs})
+    with pytest.raises(ValueError, match=r"batch\['action'\]"):
+        policy.compute_loss({"obs": obs, "init_pos": pos, "init_vel": vel, "action": torch.zeros(1, 3, 2)})
+
+
+def test_make_policy_rejects_unknown_names_and_options() -> None:
+    with pytest.raises(mpdiff.InputError, match="unknown policy"):
+        mpdiff.make_policy("gpt", 2, 2)
+    with pytest.raises(mpdiff.InputError, match="unknown preset"):
+        mpdiff.make_policy("mpd", 2, 2, preset="huge")
+    with pytest.raises(mpdiff.InputError, match="net.d_modl: unknown option"):
+        mpdiff.make_policy("mpd", 2, 2, overrides={"net.d_modl": 3})
+    with pytest.raises(mpdiff.InputError, match="t_act"):
+        mpdiff.make_policy("mpd", 2, 2, overrides={"t_act": 13})
+
+
+def test_paper_presets_have_the_reference_sizes() -> None:
+    # reference-mpd.md §2.1: about 7.38 M parameters for MPD on OA (S = 2, D = 2); §4.3: DP-C about 60 M.
+    mpd = mpdiff.make_policy("mpd", 2, 2, overrides={"prodmp.num_basis": 12, "dt": 1 / 30})
+    assert abs(sum(p.numel() for p in mpd.parameters()) - 7.38e6) < 0.01e6
+    assert mpd.prodmp.num_params == 26
+    dpc = mpdiff.make_policy("dp_c", 2, 2)
+    assert 55e6 < sum(p.numel() for p in dpc.parameters()) < 70e6
+    beso = mpdiff.make_policy("beso", 2, 2)
+    assert beso.config.diffusion.num_steps == 5 and beso.config.optim.ema_max_decay == 0.9999
+    assert beso.net.memory_mask is not None and mpd.net.memory_mask is None
+
+
+def test_last_token_readout_equals_full_computation() -> None:
+    policy = mpdiff.make_policy("mpd", obs_dim=3, action_dim=2, preset="tiny").eval()
+    net = policy.net
+    x, c_noise, obs = torch.randn(4, 12, 2), torch.randn(4), torch.randn(4, 3, 3)
+    fast = net(x, c_noise, obs)
+    # The same network evaluated on every token of every layer, read out at the last token.
+    sigma_token = net.sigma_emb(c_noise)[:, None]
+    memory = net.cond_encoder(torch.cat([sigma_token, net.obs_emb(obs)], 1) + net.cond_pos)
+    h = net.action_emb(x) + net.action_pos
+    for block in net.blocks:
+        h = block(h, memory, None)
+    torch.testing.assert_close(fast, net.head(net.ln_f(h[:, -1])), rtol=1e-5, atol=1e-6)
