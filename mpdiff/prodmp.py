@@ -272,6 +272,10 @@ class ProDMP:
         self._check("init_vel", init_vel, (batch, self.num_dof), f"(B, D={self.num_dof})")
         if params is not None:
             self._check("params", params, (batch, self.num_params), f"(B, P={self.num_params})")
+            for name, x in (("init_pos", init_pos), ("init_vel", init_vel)):
+                if x.dtype != params.dtype or x.device != params.device:
+                    raise ValueError(f"{name} must have the dtype and device of params ({params.dtype}, "
+                                     f"{params.device}), got {x.dtype}, {x.device}")
         if times is not None:
             if not isinstance(times, Tensor) or times.dim() not in (1, 2):
                 raise ValueError("times must be a tensor of shape (T,) or (B, T), in s")
@@ -325,7 +329,8 @@ class ProDMP:
             traj: (B, T, D) positions at `times`.
             init_pos: (B, D); init_vel: (B, D) per second.
             times: (T,) or (B, T) in s; None means the default grid.
-            ridge: Tikhonov regulariser; needed where N + 1 > T and the system is singular (OA: N 12, T 12).
+            ridge: Tikhonov regulariser on the unit-norm basis columns; needed where N + 1 > T and the system is
+                singular (OA: N 12, T 12).
         Returns:
             params (B, P), same dtype as traj.
         """
@@ -336,8 +341,13 @@ class ProDMP:
         h, h_init = basis[..., : self.num_basis + 1], basis[..., self.num_basis + 1 :]
         init = torch.stack([init_pos, init_vel], dim=1).double()  # (B, 2, D)
         residual = traj.double() - torch.matmul(h_init, init)  # (B, T, D)
+        # Columns scaled to unit norm first, so that the ridge means the same for the tiny weight columns
+        # (peak about 0.01, reference §1.10) as for the goal column.
+        norm = h.norm(dim=-2, keepdim=True).clamp_min(1e-300)  # (..., 1, N + 1)
+        h = h / norm
         gram = torch.matmul(h.transpose(-1, -2), h) + ridge * torch.eye(h.shape[-1], dtype=torch.float64)
         theta = torch.linalg.solve(gram, torch.matmul(h.transpose(-1, -2), residual))  # (B, N + 1, D)
+        theta = theta / norm.transpose(-1, -2)
         return theta.transpose(1, 2).reshape(batch, self.num_params).to(traj.dtype)
 
     def __repr__(self) -> str:

@@ -5,14 +5,19 @@
 #      against 7.4 M, see README) and the U-Net levels of 64/128/256 channels; with batch 64 a
 #      task x policy x seed run fits in well under an hour on 2 cores. Dropout 0.1: with 4x fewer weights the
 #      paper's 0.3 mostly slows learning.
+#      MPD's ProDMP basis columns are scaled to peak 1 (auto_scale_basis): the raw weight columns peak near 0.01,
+#      so the head must otherwise output weights in the hundreds. On the bimodal test task the tiny model's
+#      median sample error after 400 steps fell from 0.18 to 0.09 with it (see issue #2 note).
 # tiny: for tests only; a few seconds of training.
 mpd:
   paper: {}
   cpu:
     net: {n_layers: 4, d_model: 128, dropout_attn: 0.1}
+    prodmp: {auto_scale_basis: true}
     optim: {batch_size: 64}
   tiny:
-    net: {n_layers: 2, d_model: 32, n_heads: 2, dropout_attn: 0.0}
+    net: {n_layers: 2, d_model: 64, n_heads: 4, dropout_attn: 0.0}
+    prodmp: {auto_scale_basis: true}
     optim: {batch_size: 64, warmup_steps: 20, lr: 0.001}
 beso:
   paper: {}
@@ -20,7 +25,7 @@ beso:
     net: {n_layers: 4, d_model: 128, dropout_attn: 0.1}
     optim: {batch_size: 64}
   tiny:
-    net: {n_layers: 2, d_model: 32, n_heads: 2, dropout_attn: 0.0}
+    net: {n_layers: 2, d_model: 64, n_heads: 4, dropout_attn: 0.0}
     optim: {batch_size: 64, warmup_steps: 20, lr: 0.001}
 dp_t:
   paper: {}
@@ -28,7 +33,7 @@ dp_t:
     net: {n_layers: 4, d_model: 128, dropout_attn: 0.1}
     optim: {batch_size: 64}
   tiny:
-    net: {n_layers: 2, d_model: 32, n_heads: 2, dropout_attn: 0.0}
+    net: {n_layers: 2, d_model: 64, n_heads: 4, dropout_attn: 0.0}
     optim: {batch_size: 64, warmup_steps: 20, lr: 0.001}
 dp_c:
   paper: {}
