@@ -6,6 +6,7 @@ import pytest
 import torch
 
 import mpdiff
+from mpdiff.nets.transformer import batched_conditions
 from mpdiff.policies.base import dense_times, interpolate_linear
 
 POLICIES = ["mpd", "beso", "dp_t", "dp_c"]
@@ -181,5 +182,18 @@ def test_last_token_readout_equals_full_computation() -> None:
     memory = net.cond_encoder(torch.cat([sigma_token, net.obs_emb(obs)], 1) + net.cond_pos)
     h = net.action_emb(x) + net.action_pos
     for block in net.blocks:
-        h = block(h, memory, None)
+        h = block(h, block.cross_attn.memory_kv(memory), None)
     torch.testing.assert_close(fast, net.head(net.ln_f(h[:, -1])), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["mpd", "beso", "dp_t"])
+def test_conditions_computed_for_all_levels_at_once_equal_those_computed_per_call(name: str) -> None:
+    policy = mpdiff.make_policy(name, obs_dim=3, action_dim=2, preset="tiny").eval()
+    obs = torch.randn(5, policy.config.t_obs, 3)
+    levels = torch.tensor([10.0, 0.7, 0.05])
+    batched = batched_conditions(policy.net, levels, obs)
+    for i, level in enumerate(levels):
+        single = policy.net.condition(level.expand(5), obs)
+        for (k1, v1), (k2, v2) in zip(batched[i], single, strict=True):
+            torch.testing.assert_close(k1, k2, rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(v1, v2, rtol=1e-5, atol=1e-6)

@@ -17,6 +17,8 @@ from torch import Tensor, nn
 
 from mpdiff.nets.embeddings import SigmaEmbedding
 
+Cond = list[tuple[Tensor, Tensor]]  # per decoder layer: keys and values of the condition memory
+
 
 @dataclass(frozen=True)
 class TransformerConfig:
@@ -65,7 +67,8 @@ class SelfAttention(nn.Module):
 
 
 class CrossAttention(nn.Module):
-    """Multi-head attention of x (B, T, E) over memory (B, S, E); mask (T, S) boolean, True = may attend."""
+    """Multi-head attention of x (B, T, E) over a memory (B, S, E), given as its keys and values (`memory_kv`)
+    so that they can be computed once for several calls; mask (T, S) boolean, True = may attend."""
 
     def __init__(self, d_model: int, n_heads: int, dropout: float) -> None:
         super().__init__()
@@ -74,13 +77,17 @@ class CrossAttention(nn.Module):
         self.key_value = nn.Linear(d_model, 2 * d_model)
         self.proj = nn.Linear(d_model, d_model)
 
-    def forward(self, x: Tensor, memory: Tensor, mask: Tensor | None = None) -> Tensor:
+    def memory_kv(self, memory: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, S, E) -> keys and values, each (B, nh, S, hs)."""
+        B, S, E = memory.shape
+        k, v = self.key_value(memory).view(B, S, 2, self.n_heads, E // self.n_heads).permute(2, 0, 3, 1, 4)
+        return k, v
+
+    def forward(self, x: Tensor, kv: tuple[Tensor, Tensor], mask: Tensor | None = None) -> Tensor:
         B, T, E = x.shape
-        S, nh = memory.shape[1], self.n_heads
-        q = self.query(x).view(B, T, nh, E // nh).transpose(1, 2)  # (B, nh, T, hs)
-        k, v = self.key_value(memory).view(B, S, 2, nh, E // nh).permute(2, 0, 3, 1, 4)  # 2 x (B, nh, S, hs)
+        q = self.query(x).view(B, T, self.n_heads, E // self.n_heads).transpose(1, 2)  # (B, nh, T, hs)
         p = self.dropout if self.training else 0.0
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=p)
+        y = F.scaled_dot_product_attention(q, *kv, attn_mask=mask, dropout_p=p)
         return self.proj(y.transpose(1, 2).reshape(B, T, E))
 
 
@@ -97,12 +104,14 @@ class DecoderBlock(nn.Module):
                                  nn.Linear(cfg.ff_factor * E, E))
         self.drop = nn.Dropout(p)
 
-    def forward(self, x: Tensor, memory: Tensor, memory_mask: Tensor | None, last_only: bool = False) -> Tensor:
-        """x (B, T, E), memory (B, S, E) -> (B, T, E), or (B, 1, E) for the last token alone."""
+    def forward(self, x: Tensor, kv: tuple[Tensor, Tensor], memory_mask: Tensor | None,
+                last_only: bool = False) -> Tensor:
+        """x (B, T, E), kv the memory's keys and values (cross_attn.memory_kv) -> (B, T, E), or (B, 1, E) for
+        the last token alone."""
         residual = x[:, -1:] if last_only else x
         x = residual + self.drop(self.self_attn(self.ln_self(x), last_only))
         mask = memory_mask[-1:] if last_only and memory_mask is not None else memory_mask
-        x = x + self.drop(self.cross_attn(self.ln_cross(x), memory, mask))
+        x = x + self.drop(self.cross_attn(self.ln_cross(x), kv, mask))
         return x + self.drop(self.mlp(self.ln_mlp(x)))
 
 
@@ -163,20 +172,36 @@ class CausalTransformer(nn.Module):
         if readout == "all":
             _init_weights(self.head)
 
-    def forward(self, x: Tensor, c_noise: Tensor, obs: Tensor) -> Tensor:
-        """x (B, H, D) scaled noisy actions, c_noise (B,), obs (B, t_obs, cond_dim) ->
-        (B, H, output_dim) for readout "all", (B, output_dim) for "last"."""
+    def condition(self, c_noise: Tensor, obs: Tensor) -> Cond:
+        """The cross-attention keys and values of every layer for noise level c_noise (B,) and observation
+        tokens obs (B, t_obs, cond_dim): what `forward` needs besides x, computable for several levels at once."""
         sigma_token = self.sigma_emb(c_noise)[:, None]  # (B, 1, E)
         cond = torch.cat([sigma_token, self.obs_emb(obs)], dim=1) + self.cond_pos  # (B, 1 + t_obs, E)
         memory = self.cond_encoder(self.drop(cond))
+        return [block.cross_attn.memory_kv(memory) for block in self.blocks]
+
+    def forward(self, x: Tensor, c_noise: Tensor, obs: Tensor, *, cond: Cond | None = None) -> Tensor:
+        """x (B, H, D) scaled noisy actions, c_noise (B,), obs (B, t_obs, cond_dim) ->
+        (B, H, output_dim) for readout "all", (B, output_dim) for "last". `cond` (from `condition`) replaces
+        c_noise and obs when given."""
+        if cond is None:
+            cond = self.condition(c_noise, obs)
         h = self.drop(self.action_emb(x) + self.action_pos)  # (B, H, E)
         last = len(self.blocks) - 1
-        for i, block in enumerate(self.blocks):
+        for i, (block, kv) in enumerate(zip(self.blocks, cond, strict=True)):
             # The "last" readout needs only the last token of the final layer: skip the other rows there.
-            h = block(h, memory, self.memory_mask, last_only=self.readout == "last" and i == last)
+            h = block(h, kv, self.memory_mask, last_only=self.readout == "last" and i == last)
         if self.readout == "last":
             return self.head(self.ln_f(h[:, -1]))  # (B, 1, E) -> (B, P)
         return self.head(self.ln_f(h))
+
+
+def batched_conditions(net: CausalTransformer, c_noise: Tensor, obs: Tensor) -> list[Cond]:
+    """`net.condition` for K noise levels c_noise (K,) and one observation batch (B, t_obs, cond_dim), in one
+    batched pass (each weight is read once, not K times). Returns K conditions for batch B."""
+    K, B = c_noise.shape[0], obs.shape[0]
+    both = net.condition(c_noise.repeat_interleave(B), obs.repeat(K, *([1] * (obs.dim() - 1))))  # K B rows
+    return [[(k[i * B:(i + 1) * B], v[i * B:(i + 1) * B]) for k, v in both] for i in range(K)]
 
 
 def _init_weights(module: nn.Module) -> None:

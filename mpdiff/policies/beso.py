@@ -13,8 +13,8 @@ from torch import Tensor
 
 from mpdiff.diffusion.karras import append_dims, get_sampler, karras_scalings, rand_log_logistic
 from mpdiff.nets.encoders import StateTokens
-from mpdiff.nets.transformer import CausalTransformer, TransformerConfig
-from mpdiff.policies.base import OptimConfig, Policy, PolicyConfig, interpolate_linear
+from mpdiff.nets.transformer import CausalTransformer, Cond, TransformerConfig
+from mpdiff.policies.base import OptimConfig, Policy, PolicyConfig, conditions_by_level, interpolate_linear
 from mpdiff.policies.mpd import DiffusionConfig
 
 LOSS_WEIGHTINGS = ("none", "edm")
@@ -49,11 +49,12 @@ class BESOPolicy(Policy):
         self.net = CausalTransformer(c.net, c.action_dim, self.encoder.out_dim, c.t_obs, c.horizon, c.action_dim,
                                      readout="all", memory_mask=c.predict_past)
 
-    def denoise(self, x: Tensor, sigma: Tensor, state: Tensor) -> Tensor:
-        """D(x; sigma) for x (B, H, D), sigma (B,), state (B, t_obs, O') -> (B, H, D)."""
-        c_skip, c_out, c_in, c_noise = (append_dims(c, x.dim()) for c in
-                                        karras_scalings(sigma, self.config.diffusion.sigma_data))
-        return c_skip * x + c_out * self.net(c_in * x, c_noise.flatten(), state)
+    def denoise(self, x: Tensor, sigma: Tensor, state: Tensor, cond: Cond | None = None) -> Tensor:
+        """D(x; sigma) for x (B, H, D), sigma (B,), state (B, t_obs, O') -> (B, H, D); `cond` is the network's
+        precomputed condition for (sigma, state), if any."""
+        c_skip, c_out, c_in, c_noise = karras_scalings(sigma, self.config.diffusion.sigma_data)
+        c_skip, c_out, c_in = (append_dims(c, x.dim()) for c in (c_skip, c_out, c_in))
+        return c_skip * x + c_out * self.net(c_in * x, c_noise, state, cond=cond)
 
     def _loss(self, batch: dict[str, Tensor], generator: torch.Generator | None) -> Tensor:
         d = self.config.diffusion
@@ -72,8 +73,11 @@ class BESOPolicy(Policy):
         c, d = self.config, self.config.diffusion
         state = self.encoder(obs)
         sigmas = d.sigmas()
+        levels = sigmas[:-1].to(obs.dtype)
+        conds = conditions_by_level(self.net, levels, karras_scalings(levels, d.sigma_data)[3], state)
         x = self._noise((obs.shape[0], c.horizon, c.action_dim), obs, generator) * sigmas[0].item()
         kwargs = {"generator": generator} if d.sampler != "dpmpp_2m" else {}
-        x = get_sampler(d.sampler)(lambda x, sigma: self.denoise(x, sigma, state), x, sigmas, **kwargs)
+        x = get_sampler(d.sampler)(lambda x, sigma: self.denoise(x, sigma, state, conds.get(sigma[0].item())),
+                                   x, sigmas, **kwargs)
         chunk = x[:, -c.t_pred:]
         return chunk if times is None else interpolate_linear(chunk, init_pos, c.dt, times.to(chunk))

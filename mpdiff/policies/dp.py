@@ -5,6 +5,7 @@ Both denoise the t_obs - 1 past actions too and return the last t_pred.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
@@ -13,9 +14,9 @@ from torch import Tensor
 
 from mpdiff.diffusion.ddpm import DDPMSchedule, sample_ddim, sample_ddpm
 from mpdiff.nets.encoders import FlattenHistory, StateTokens
-from mpdiff.nets.transformer import CausalTransformer, TransformerConfig
+from mpdiff.nets.transformer import CausalTransformer, Cond, TransformerConfig
 from mpdiff.nets.unet1d import ConditionalUnet1D, UNetConfig
-from mpdiff.policies.base import OptimConfig, Policy, PolicyConfig, interpolate_linear
+from mpdiff.policies.base import OptimConfig, Policy, PolicyConfig, conditions_by_level, interpolate_linear
 
 SAMPLERS = ("ddpm", "ddim")
 
@@ -69,7 +70,12 @@ class DiffusionPolicy(Policy):
         self.schedule = DDPMSchedule(config.ddpm.num_train_steps)
 
     def eps(self, x: Tensor, t: Tensor, state: Tensor) -> Tensor:
+        """Predicted noise (B, H, D) for x_t (B, H, D) at integer steps t (B,), encoded observations state."""
         raise NotImplementedError
+
+    def _eps_model(self, state: Tensor) -> Callable[[Tensor, Tensor], Tensor]:
+        """eps(x_t, t) for one sampling run with the observations fixed."""
+        return lambda x, t: self.eps(x, t, state)
 
     def _loss(self, batch: dict[str, Tensor], generator: torch.Generator | None) -> Tensor:
         target = batch["action"][:, -self.config.horizon:]
@@ -85,7 +91,7 @@ class DiffusionPolicy(Policy):
         state = self.encoder(obs)
         x = self._noise((obs.shape[0], c.horizon, c.action_dim), obs, generator)
         sampler = sample_ddpm if d.sampler == "ddpm" else sample_ddim
-        x = sampler(lambda x, t: self.eps(x, t, state), x, self.schedule, d.num_steps, clip_sample=d.clip_sample,
+        x = sampler(self._eps_model(state), x, self.schedule, d.num_steps, clip_sample=d.clip_sample,
                     generator=generator)
         chunk = x[:, -c.t_pred:]
         return chunk if times is None else interpolate_linear(chunk, init_pos, c.dt, times.to(chunk))
@@ -101,8 +107,13 @@ class DPTPolicy(DiffusionPolicy):
         self.net = CausalTransformer(c.net, c.action_dim, self.encoder.out_dim, c.t_obs, c.horizon, c.action_dim,
                                      readout="all", memory_mask=c.predict_past)
 
-    def eps(self, x: Tensor, t: Tensor, state: Tensor) -> Tensor:
-        return self.net(x, t.to(x.dtype), state)
+    def eps(self, x: Tensor, t: Tensor, state: Tensor, cond: Cond | None = None) -> Tensor:
+        return self.net(x, t.to(x.dtype), state, cond=cond)
+
+    def _eps_model(self, state: Tensor) -> Callable[[Tensor, Tensor], Tensor]:
+        steps = torch.tensor(self.schedule.timesteps(self.config.ddpm.num_steps), device=state.device)
+        conds = conditions_by_level(self.net, steps, steps.to(state.dtype), state)
+        return lambda x, t: self.eps(x, t, state, conds.get(t[0].item()))
 
 
 class DPCPolicy(DiffusionPolicy):

@@ -17,8 +17,8 @@ from torch import Tensor
 
 from mpdiff.diffusion.karras import append_dims, get_sampler, get_sigmas, rand_log_logistic, trajectory_scalings
 from mpdiff.nets.encoders import StateTokens
-from mpdiff.nets.transformer import CausalTransformer, TransformerConfig
-from mpdiff.policies.base import Policy, PolicyConfig
+from mpdiff.nets.transformer import CausalTransformer, Cond, TransformerConfig
+from mpdiff.policies.base import Policy, PolicyConfig, conditions_by_level
 from mpdiff.prodmp import ProDMP
 
 
@@ -99,14 +99,14 @@ class MPDPolicy(Policy):
                                      self.prodmp.num_params, readout="last")
 
     def denoise(self, x: Tensor, sigma: Tensor, state: Tensor, init_pos: Tensor, init_vel: Tensor,
-                times: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """D(x; sigma): x (B, t_pred, D) noisy chunk, sigma (B,), state (B, t_obs, O') encoded observations.
+                cond: Cond | None = None) -> tuple[Tensor, Tensor]:
+        """D(x; sigma): x (B, t_pred, D) noisy chunk, sigma (B,), state (B, t_obs, O') encoded observations;
+        `cond` is the network's precomputed condition for (sigma, state), if any.
 
-        Returns the denoised chunk (B, T, D), decoded at `times` (default: the control grid), and the ProDMP
-        parameters (B, P)."""
+        Returns the denoised chunk (B, t_pred, D) and the ProDMP parameters (B, P)."""
         _, _, c_in, c_noise = trajectory_scalings(sigma, self.config.diffusion.sigma_data)
-        params = self.net(append_dims(c_in, x.dim()) * x, c_noise, state)
-        return self.prodmp.decode(params, init_pos, init_vel, times=times), params
+        params = self.net(append_dims(c_in, x.dim()) * x, c_noise, state, cond=cond)
+        return self.prodmp.decode(params, init_pos, init_vel), params
 
     def _loss(self, batch: dict[str, Tensor], generator: torch.Generator | None) -> Tensor:
         d, c = self.config.diffusion, self.config
@@ -122,11 +122,13 @@ class MPDPolicy(Policy):
         d, c = self.config.diffusion, self.config
         state = self.encoder(obs)
         sigmas = d.sigmas()
+        levels = sigmas[:-1].to(obs.dtype)
+        conds = conditions_by_level(self.net, levels, trajectory_scalings(levels, d.sigma_data)[3], state)
         final_params = None
 
         def denoise(x: Tensor, sigma: Tensor) -> Tensor:
             nonlocal final_params
-            chunk, final_params = self.denoise(x, sigma, state, init_pos, init_vel)
+            chunk, final_params = self.denoise(x, sigma, state, init_pos, init_vel, conds.get(sigma[0].item()))
             return chunk
 
         x = self._noise((obs.shape[0], c.t_pred, c.action_dim), obs, generator) * sigmas[0].item()
