@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from pathlib import Path
 
 from mpdiff.errors import InputError
 
@@ -53,12 +55,115 @@ def _build_parser() -> argparse.ArgumentParser:
     lat.add_argument("--threads", type=_positive_int, default=None, metavar="N",
                      help="torch intra-op threads (default: torch's choice, recorded in the output)")
     lat.add_argument("--json", default=None, metavar="FILE", help="also write the rows and machine as JSON")
+    tr = sub.add_parser(
+        "train", formatter_class=_Formatter, help="train a policy on a folder of demonstrations",
+        description="Train a policy on demonstrations (one folder per demonstration, one .npz per key) and write a"
+                    " run directory: config.json, normalizer.json, metrics.jsonl, loss.png, checkpoints/{last,best}."
+                    " Any further --section.key=value overrides a config field: train.* the loop (e.g."
+                    " --train.val_every=200), data.* the dataset description, everything else the policy"
+                    " (e.g. --optim.lr=3e-4, --net.d_model=128, --diffusion.num_steps=5).",
+        epilog="examples:\n  mpdiff train --data ../shared/data/obstacle_avoidance --task oa --policy mpd --preset tiny"
+               " --steps 200 --out runs/oa-mpd\n  mpdiff train --resume runs/oa-mpd")
+    tr.add_argument("--data", metavar="DIR", help="folder of demonstration folders")
+    tr.add_argument("--task", default=None, metavar="TASK",
+                    help="dataset description preset (oa), used when DIR has no dataset.yaml")
+    tr.add_argument("--policy", default="mpd", choices=POLICY_NAMES, metavar="NAME",
+                    help=f"one of {', '.join(POLICY_NAMES)}")
+    tr.add_argument("--preset", default="cpu", choices=PRESET_NAMES, metavar="PRESET",
+                    help="model and budget profile: paper (the paper's, for a GPU), cpu (2 cores), tiny (tests)")
+    tr.add_argument("--steps", type=_positive_int, default=None, metavar="N",
+                    help="optimiser steps (default: the profile's)")
+    tr.add_argument("--num-demos", type=_positive_int, default=None, metavar="K",
+                    help="use only the first K demonstrations in sorted order (all by default)")
+    tr.add_argument("--seed", type=int, default=None, metavar="S", help="seed of split, order, noise and weights "
+                    "(default: 0)")
+    tr.add_argument("--out", default=None, metavar="RUN_DIR", help="run directory (default: runs/<task>-<policy>)")
+    tr.add_argument("--resume", default=None, metavar="RUN_DIR",
+                    help="continue RUN_DIR from its last checkpoint with its saved config")
+    tr.add_argument("--checkpoint-every", type=_positive_int, default=None, metavar="N",
+                    help="steps between checkpoints (default: the profile's)")
+    tr.add_argument("--device", default="auto", metavar="DEV", help="auto (cuda when present), cpu or cuda")
+    tr.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    info = sub.add_parser(
+        "info", formatter_class=_Formatter, help="summarise a folder of demonstrations",
+        description="Demonstrations, lengths, keys with shapes, dtypes and ranges, and the number of training"
+                    " windows for the given t_obs and t_pred.",
+        epilog="example:\n  mpdiff info ../shared/data/obstacle_avoidance --task oa")
+    info.add_argument("data", metavar="DIR", help="folder of demonstration folders")
+    info.add_argument("--task", default=None, metavar="TASK", help="dataset description preset, if no dataset.yaml")
+    info.add_argument("--t-obs", type=_positive_int, default=3, metavar="N", help="observation steps per window")
+    info.add_argument("--t-pred", type=_positive_int, default=12, metavar="N", help="predicted steps per window")
     return parser
 
 
-def _cmd_latency(args: argparse.Namespace) -> int:
+def _split_overrides(extra: list[str]) -> dict:
+    from mpdiff.config import parse_override
+
+    overrides = {}
+    for text in extra:
+        if not text.startswith("--") or "." not in text.split("=", 1)[0]:
+            raise InputError(f"unrecognized argument {text!r} (config overrides look like --section.key=value)")
+        key, value = parse_override(text)
+        overrides[key] = value
+    return overrides
+
+
+def _cmd_train(args: argparse.Namespace, extra: list[str]) -> int:
+    from mpdiff.config import from_dict, to_dict
+    from mpdiff.runtime import resolve_device
+    from mpdiff.train import RunConfig, resolve_config, train
+
+    overrides = _split_overrides(extra)
+    device = resolve_device(args.device)
+    if args.resume:
+        run_dir = Path(args.resume)
+        if args.data or overrides:
+            raise InputError("--resume: continues with the run's saved config; drop --data and overrides")
+        try:
+            saved = json.loads((run_dir / "config.json").read_text())
+            saved.pop("mpdiff_run", None)
+            cfg = from_dict(RunConfig, saved)
+        except FileNotFoundError as e:
+            raise InputError(f"{run_dir / 'config.json'}: missing; is {run_dir} a training run?") from e
+        except json.JSONDecodeError as e:
+            raise InputError(f"{run_dir / 'config.json'}: corrupt ({e})") from e
+        demos = None
+    else:
+        if not args.data:
+            raise InputError("--data: required (or --resume RUN_DIR)")
+        train_over = {"train.checkpoint_every": args.checkpoint_every} if args.checkpoint_every else {}
+        cfg, demos = resolve_config(args.data, args.policy, args.preset, args.task, args.num_demos,
+                                    overrides | train_over, steps=args.steps, seed=args.seed)
+        run_dir = Path(args.out or f"runs/{args.task or Path(args.data).name}-{args.policy}")
+        if (run_dir / "config.json").exists():
+            raise InputError(f"--out: {run_dir} already holds a run; use --resume {run_dir} or another --out")
+    print(json.dumps({"run_dir": str(run_dir), "device": str(device), **to_dict(cfg)}, indent=1), file=sys.stderr)
+    result = train(cfg, run_dir, demos=demos, resume=bool(args.resume), device=device,
+                   progress=not args.no_progress)
+    vals = [r for r in result["records"] if r.get("kind") == "val"]
+    summary = f"trained {result['step']} steps -> {run_dir}"
+    if vals:
+        summary += f"; val loss {vals[-1]['loss']:.4g}, start/end deviation {vals[-1].get('start_dev', 0):.3g}" \
+                   f"/{vals[-1].get('end_dev', 0):.3g} (normalised)"
+    print(summary)
+    return 0
+
+
+def _cmd_info(args: argparse.Namespace, extra: list[str]) -> int:
+    from mpdiff.data.info import dataset_summary, format_summary
+
+    if extra:
+        raise InputError(f"unrecognized arguments: {' '.join(extra)}")
+    print(format_summary(dataset_summary(Path(args.data), args.task, args.t_obs, args.t_pred)))
+    return 0
+
+
+def _cmd_latency(args: argparse.Namespace, extra: list[str]) -> int:
     import torch
 
+    if extra:
+        raise InputError(f"unrecognized arguments: {' '.join(extra)}")
     from mpdiff.eval.latency import format_table, policy_latency, prodmp_latency
     from mpdiff.io import write_json_atomic
     from mpdiff.runtime import machine_info, resolve_device
@@ -85,18 +190,18 @@ def _cmd_latency(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"latency": _cmd_latency}
+COMMANDS = {"latency": _cmd_latency, "train": _cmd_train, "info": _cmd_info}
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `mpdiff` script: 0 success, 2 bad input or usage (one line on stderr), 1 a bug."""
     parser = _build_parser()
     try:
-        args = parser.parse_args(argv)
+        args, extra = parser.parse_known_args(argv)
         if args.command is None:
             parser.print_help()
             return 2
-        return COMMANDS[args.command](args)
+        return COMMANDS[args.command](args, extra)
     except InputError as e:
         print(f"mpdiff: error: {e}", file=sys.stderr)
         return 2

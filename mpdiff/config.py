@@ -7,6 +7,7 @@ are rejected by name; a dotted override such as `net.d_model=128` is parsed by t
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import types
 import typing
@@ -132,7 +133,11 @@ def parse_override(text: str) -> tuple[str, Any]:
     if "=" not in body:
         raise InputError(f"{text}: an override must look like --section.key=value")
     key, raw = body.split("=", 1)
-    return key, yaml.safe_load(raw) if raw else ""
+    value = yaml.safe_load(raw) if raw else ""
+    if isinstance(value, str):  # YAML 1.1 reads 3e-4 (no dot) as a string
+        with contextlib.suppress(ValueError):
+            value = float(value)
+    return key, value
 
 
 def apply_overrides(cfg: C, overrides: dict[str, Any]) -> C:

@@ -160,6 +160,10 @@ class Policy(nn.Module):
         self._check_batch(batch)
         return self._loss(batch, generator)
 
+    def forward(self, batch: dict[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
+        """The training loss, so that DistributedDataParallel (which hooks `forward`) can wrap a policy."""
+        return self.compute_loss(batch, generator)
+
     def predict(
         self,
         obs: Tensor,

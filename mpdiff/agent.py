@@ -1,0 +1,105 @@
+"""A trained run as an agent in raw units: `mpdiff.load(run_dir).act(history)` (design.md §2)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mpdiff.checkpoint import load_checkpoint
+from mpdiff.config import from_dict
+from mpdiff.data.normalize import Normalizer
+from mpdiff.data.spec import DatasetSpec
+from mpdiff.data.windows import features
+from mpdiff.errors import InputError
+from mpdiff.policies.base import Policy
+from mpdiff.policies.registry import POLICIES, build_policy
+
+
+class Agent:
+    """A policy with the normalisation it was trained with. Holds no rollout state: pass the history."""
+
+    def __init__(self, policy: Policy, normalizer: Normalizer, spec: DatasetSpec, run_dir: Path | None = None):
+        self.policy, self.normalizer, self.spec, self.run_dir = policy.eval(), normalizer, spec, run_dir
+
+    @property
+    def t_obs(self) -> int:
+        return self.policy.config.t_obs
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.policy.parameters()).device
+
+    def _check_history(self, history: dict[str, np.ndarray]) -> int:
+        rows = None
+        for key in self.spec.stored_keys:
+            if key not in history:
+                raise InputError(f"history: missing key {key!r}; needs {', '.join(self.spec.stored_keys)}")
+            array = np.asarray(history[key])
+            if array.ndim < 1 or (rows is not None and len(array) != rows):
+                raise InputError(f"history[{key!r}]: expected {rows or 'K'} rows (oldest first), got shape "
+                                 f"{array.shape}")
+            rows = len(array)
+            width = self.normalizer.offset[key].size
+            if array[0].size != width:
+                raise InputError(f"history[{key!r}]: expected {width} values per step, got {array[0].size}")
+        if rows < self.t_obs:
+            raise InputError(f"history: needs at least t_obs = {self.t_obs} rows, got {rows}")
+        return rows
+
+    def act(self, history: dict[str, np.ndarray], *, dt_out: float | None = None,
+            generator: torch.Generator | None = None) -> np.ndarray:
+        """The next chunk in raw units.
+
+        Args:
+            history: {key: (K, ...) array} in raw units, oldest first, K >= t_obs rows ending at the current step:
+                the observation keys and the action key (the commanded action of each step; the current step's
+                is unknown and ignored, NaN allowed). Rows before the last t_obs only feed the velocities.
+                A window cut from a demonstration folder can be passed as it is; extra keys are ignored.
+            dt_out: resample the chunk every dt_out seconds (MPD: ProDMP re-decoding).
+        Returns:
+            (t_pred, D) actions for the steps t .. t + t_pred - 1, or (K', D) at dt_out spacing.
+        """
+        rows = self._check_history(history)
+        arrays = {k: np.asarray(history[k], dtype=np.float64)[:rows] for k in self.spec.stored_keys}
+        obs, action, action_vel = features(arrays, self.spec, self.normalizer)
+        to = lambda x: torch.as_tensor(x[None], dtype=torch.float32, device=self.device)  # noqa: E731
+        chunk = self.policy.predict(to(obs[-self.t_obs:]), to(action[-2]), to(action_vel[-2]), dt_out=dt_out,
+                                    generator=generator)[0]
+        shape = np.asarray(history[self.spec.action_key]).shape[1:]
+        raw = self.normalizer.denormalize(self.spec.action_key, chunk.cpu().double().numpy())
+        return raw.reshape(len(raw), *shape)
+
+
+def load(run_dir: str | Path, checkpoint: str = "best", device: str | torch.device = "cpu") -> Agent:
+    """The EMA policy of a training run with its normalisation; nothing is unpickled.
+
+    Raises InputError for a missing or corrupt file, or a checkpoint that belongs to another policy."""
+    run_dir = Path(run_dir)
+    config_path = run_dir / "config.json"
+    try:
+        config = json.loads(config_path.read_text())
+        normalizer = Normalizer.from_json(json.loads((run_dir / "normalizer.json").read_text()))
+    except FileNotFoundError as e:
+        raise InputError(f"{e.filename}: missing; is {run_dir} a training run?") from e
+    except (json.JSONDecodeError, KeyError) as e:
+        raise InputError(f"{run_dir}: corrupt run files ({e})") from e
+    name = config.get("policy_name")
+    if name not in POLICIES:
+        raise InputError(f"{config_path}: unknown policy {name!r}")
+    config_cls, _ = POLICIES[name]
+    policy = build_policy(name, from_dict(config_cls, config["policy"]))
+    ckpt = load_checkpoint(run_dir / "checkpoints" / checkpoint, training=False)
+    if ckpt["state"].get("policy_name") != name:
+        raise InputError(f"{run_dir / 'checkpoints' / checkpoint}: a checkpoint of policy "
+                         f"{ckpt['state'].get('policy_name')!r}, but the run is {name!r}")
+    weights = {k.removeprefix("module."): v for k, v in ckpt["ema"].items() if k.startswith("module.")}
+    try:
+        policy.load_state_dict(weights)
+    except RuntimeError as e:
+        raise InputError(f"{run_dir / 'checkpoints' / checkpoint}: weights do not fit the config: "
+                         f"{str(e).splitlines()[0]}") from e
+    spec = from_dict(DatasetSpec, config["dataset"])
+    return Agent(policy.to(device), normalizer, spec, run_dir)

@@ -1,0 +1,379 @@
+"""Training: AdamW with decay groups, linear warm-up then cosine decay, EMA with the reference's warm-up,
+validation, checkpoints and exact resume (reference-mpd.md §3.1, §3.3, §3.5, §3.6).
+
+A run directory holds config.json (everything needed to rebuild the run), normalizer.json, metrics.jsonl (one
+JSON object per line), loss.png and checkpoints/{last,best}. Under torchrun the batch is split over the
+processes with DistributedSampler and rank 0 alone writes.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from torch.optim.swa_utils import AveragedModel
+from torch.utils.data import DistributedSampler
+from tqdm import tqdm
+
+from mpdiff.checkpoint import load_checkpoint, save_checkpoint
+from mpdiff.config import dotted_to_nested as nested
+from mpdiff.config import from_dict, load_preset, merge, to_dict
+from mpdiff.data.demos import load_demos
+from mpdiff.data.normalize import Normalizer
+from mpdiff.data.spec import DatasetSpec, load_spec
+from mpdiff.data.windows import Windows, fit_normalizer, make_windows, split_demos
+from mpdiff.errors import InputError
+from mpdiff.io import write_bytes_atomic, write_json_atomic
+from mpdiff.policies.base import Policy
+from mpdiff.policies.registry import POLICIES, PRESETS, build_policy, policy_config
+from mpdiff.runtime import machine_info
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The training loop's own settings; the optimiser's hyperparameters live in the policy config (optim)."""
+
+    steps: int = 50_000  # optimiser steps
+    seed: int = 0  # data split, data order, noise, initial weights
+    log_every: int = 50  # steps between training records in metrics.jsonl
+    val_every: int = 1000  # steps between validations (0: never)
+    checkpoint_every: int = 1000  # steps between checkpoints of `last` (and the end of training)
+    eval_every: int = 0  # steps between evaluations in the environment, when a hook is given (0: never)
+    grad_clip: float = 0.0  # max gradient norm (0: off, as the reference)
+    deviation_windows: int = 256  # validation windows sampled for the start/end-point deviation
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("val_every", "checkpoint_every", "eval_every", "deviation_windows"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
+        if self.grad_clip < 0:
+            raise ValueError(f"train.grad_clip must be >= 0, got {self.grad_clip}")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything that defines a training run; saved as config.json."""
+
+    data: str
+    policy_name: str
+    preset: str = "cpu"
+    task: str | None = None
+    num_demos: int | None = None
+    train: TrainConfig = field(default_factory=TrainConfig)
+    dataset: DatasetSpec = field(default_factory=lambda: DatasetSpec(obs_keys=("obs",)))
+    policy: dict = field(default_factory=dict)  # the policy's config, as to_dict gives it
+
+
+def resolve_config(data: str, policy_name: str, preset: str = "cpu", task: str | None = None,
+                   num_demos: int | None = None, overrides: dict[str, Any] | None = None,
+                   steps: int | None = None, seed: int | None = None) -> tuple[RunConfig, list]:
+    """Build the run config from presets (train.yaml, tasks.yaml, policies.yaml) and dotted overrides.
+
+    Overrides `train.*` go to TrainConfig, `data.*` to the DatasetSpec, all others to the policy config
+    (e.g. `optim.lr`, `net.d_model`). Returns the config and the loaded demonstrations."""
+    if policy_name not in POLICIES:
+        raise InputError(f"--policy: unknown policy {policy_name!r}; known: {', '.join(POLICIES)}")
+    if preset not in PRESETS:
+        raise InputError(f"--preset: unknown preset {preset!r}; known: {', '.join(PRESETS)}")
+    over = nested(overrides or {})
+    spec = load_spec(Path(data), task)
+    if "data" in over:
+        spec = from_dict(DatasetSpec, merge(to_dict(spec), over.pop("data")))
+    task_presets = load_preset("tasks.yaml").get(task or "", {})
+    train_values = merge(load_preset("train.yaml")[preset], task_presets.get("train", {}).get(preset, {}))
+    train_values = merge(train_values, over.pop("train", {}))
+    if steps is not None:
+        train_values["steps"] = steps
+    if seed is not None:
+        train_values["seed"] = seed
+    train_cfg = from_dict(TrainConfig, train_values)
+
+    demos = load_demos(Path(data), spec.stored_keys, spec.image_keys, num_demos)
+    obs_dim = sum(int(demos[0].arrays[spec.velocities.get(k, k)][0].size)
+                  for k in spec.obs_keys)
+    action_dim = int(demos[0].arrays[spec.action_key][0].size)
+    policy_over = merge(task_presets.get("policy", {}).get(policy_name, {}), over)
+    policy_over["dt"] = spec.dt
+    cfg = policy_config(policy_name, obs_dim, action_dim, preset, _dotted(policy_over))
+    run = RunConfig(data=str(data), policy_name=policy_name, preset=preset, task=task, num_demos=num_demos,
+                    train=train_cfg, dataset=spec, policy=to_dict(cfg))
+    return run, demos
+
+
+def _dotted(tree: dict, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict) and key != "velocities":
+            out |= _dotted(value, f"{prefix}{key}.")
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def lr_factor(step: int, warmup_steps: int, total_steps: int) -> float:
+    """Linear warm-up from 0 over warmup_steps, then cosine decay to 0 at total_steps (diffusers' cosine)."""
+    if step < warmup_steps:
+        return step / max(1, warmup_steps)
+    progress = (step - warmup_steps) / max(1, total_steps - warmup_steps)
+    return max(0.0, 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress))))
+
+
+def ema_decay(updates: int, max_decay: float, power: float) -> float:
+    """Decay after `updates` previous updates: min(max_decay, 1 - (1 + updates)^-power) (diffusers' EMAModel with
+    warm-up, inv_gamma 1): 0 at the first update (a copy), 0.9944 at 1k, 0.999 near 10k."""
+    return min(max_decay, 1.0 - (1.0 + updates) ** -power)
+
+
+def make_ema(policy: Policy) -> AveragedModel:
+    """An AveragedModel whose update uses `ema_decay` with the policy's optim settings."""
+    o = policy.config.optim
+
+    def update(ema_params: list, params: list, num_averaged: torch.Tensor) -> None:
+        decay = ema_decay(int(num_averaged), o.ema_max_decay, o.ema_power)
+        torch._foreach_lerp_(ema_params, params, 1.0 - decay)
+
+    return AveragedModel(policy, multi_avg_fn=update)
+
+
+@dataclass
+class _Dist:
+    rank: int = 0
+    world: int = 1
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def _init_distributed(device: torch.device) -> _Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return _Dist()
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return _Dist(dist.get_rank(), dist.get_world_size())
+
+
+class _Metrics:
+    """metrics.jsonl: one flushed JSON object per line (rank 0 only)."""
+
+    def __init__(self, path: Path, enabled: bool, keep_until: int | None) -> None:
+        self.path, self.enabled, self.records = path, enabled, []
+        if enabled and keep_until is not None and path.exists():  # resume: drop records past the checkpoint
+            lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+            self.records = [r for r in map(json.loads, lines) if r["step"] <= keep_until]
+            write_bytes_atomic(path, "".join(json.dumps(r) + "\n" for r in self.records).encode())
+        elif enabled:
+            write_bytes_atomic(path, b"")
+
+    def write(self, record: dict) -> None:
+        if not self.enabled:
+            return
+        self.records.append(record)
+        with open(self.path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+            f.flush()
+
+
+def plot_losses(records: list[dict], path: Path) -> None:
+    """Training and validation loss against step, log scale, written atomically as a PNG."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
+    for kind, style in (("train", "-"), ("val", "o-")):
+        rows = [r for r in records if r.get("kind") == kind and "loss" in r]
+        if rows:
+            ax.plot([r["step"] for r in rows], [r["loss"] for r in rows], style, label=kind, ms=3)
+    ax.set_yscale("log")
+    ax.set_xlabel("optimiser step")
+    ax.set_ylabel("loss")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    write_bytes_atomic(path, buf.getvalue())
+
+
+@torch.no_grad()
+def validate(policy: Policy, windows: Windows, batch_size: int, seed: int, deviation_windows: int) -> dict:
+    """Mean loss over all validation windows at fixed noise (seeded, so comparable across steps), and the start-
+    and end-point deviation (normalised units) of sampled chunks from the demonstrated ones."""
+    g = torch.Generator(device=windows.starts.device).manual_seed(seed)
+    total, count = 0.0, 0
+    was_training = policy.training
+    policy.eval()
+    for first in range(0, len(windows), batch_size):
+        index = torch.arange(first, min(first + batch_size, len(windows)), device=windows.starts.device)
+        total += policy.compute_loss(windows.batch(index), generator=g).item() * len(index)
+        count += len(index)
+    policy.train(was_training)
+    out = {"loss": total / count}
+    if deviation_windows:
+        index = torch.linspace(0, len(windows) - 1, min(deviation_windows, len(windows)),
+                               device=windows.starts.device).long()
+        batch = windows.batch(index)
+        chunk = policy.predict(batch["obs"], batch["init_pos"], batch["init_vel"], generator=g)
+        target = batch["action"][:, -policy.config.t_pred:]
+        out["start_dev"] = (chunk[:, 0] - target[:, 0]).norm(dim=-1).mean().item()
+        out["end_dev"] = (chunk[:, -1] - target[:, -1]).norm(dim=-1).mean().item()
+    return out
+
+
+def _rng_state(noise: torch.Generator, device: torch.device) -> dict[str, torch.Tensor]:
+    state = {"torch": torch.get_rng_state(), "noise": noise.get_state()}
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+EvalHook = Callable[[Policy, Normalizer, int], dict]
+
+
+def train(cfg: RunConfig, run_dir: Path, *, demos: list | None = None, resume: bool = False,
+          device: torch.device | None = None, eval_hook: EvalHook | None = None, progress: bool = True) -> dict:
+    """Train `cfg` in `run_dir` (resuming from its last checkpoint with resume) and return the final records.
+
+    eval_hook(ema_policy, normalizer, step) -> metrics runs every train.eval_every steps; a "score" in its
+    result (higher is better) then chooses the best checkpoint instead of the validation loss."""
+    run_dir = Path(run_dir)
+    device = device or torch.device("cpu")
+    tc = cfg.train
+    # -- seed, device, processes -----------------------------------------------------------------------------
+    ddp = _init_distributed(device)
+    torch.manual_seed(tc.seed)
+    if device.type == "cuda" and ddp.world > 1:
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+
+    # -- data and normaliser (fitted on the training demonstrations only) ---------------------------------------
+    spec = cfg.dataset
+    if demos is None:
+        demos = load_demos(Path(cfg.data), spec.stored_keys, spec.image_keys, cfg.num_demos)
+    train_demos, val_demos = split_demos(demos, spec.val_fraction, tc.seed)
+    norm = fit_normalizer(train_demos, spec)
+    pc = cfg.policy
+    windows = make_windows(train_demos, spec, norm, pc["t_obs"], pc["t_pred"]).to(device)
+    val_windows = make_windows(val_demos, spec, norm, pc["t_obs"], pc["t_pred"]).to(device) if val_demos else None
+
+    # -- policy, EMA, optimiser, schedule ----------------------------------------------------------------------
+    config_cls, _ = POLICIES[cfg.policy_name]
+    policy = build_policy(cfg.policy_name, from_dict(config_cls, cfg.policy)).to(device)
+    ema = make_ema(policy)
+    o = policy.config.optim
+    optimizer = torch.optim.AdamW(policy.param_groups(), lr=o.lr, betas=o.betas, eps=o.eps)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, o.warmup_steps, tc.steps))
+    model = torch.nn.parallel.DistributedDataParallel(policy) if ddp.world > 1 else policy
+    batch_per_rank = max(1, o.batch_size // ddp.world)
+    sampler = DistributedSampler(range(len(windows)), num_replicas=ddp.world, rank=ddp.rank, shuffle=True,
+                                 seed=tc.seed, drop_last=len(windows) >= ddp.world)
+    batches_per_epoch = max(1, len(sampler) // batch_per_rank)
+    noise = torch.Generator(device=device).manual_seed(tc.seed * 1000 + ddp.rank)
+
+    # -- resume ------------------------------------------------------------------------------------------------
+    step, best = 0, {"score": -math.inf, "step": None}
+    if resume:
+        ckpt = load_checkpoint(run_dir / "checkpoints" / "last")
+        policy.load_state_dict(ckpt["model"])
+        ema.load_state_dict(ckpt["ema"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["state"]["scheduler"])
+        torch.set_rng_state(ckpt["rng"]["torch"])
+        noise.set_state(ckpt["rng"]["noise"])
+        if "cuda" in ckpt["rng"] and device.type == "cuda":
+            torch.cuda.set_rng_state(ckpt["rng"]["cuda"], device)
+        step, best = ckpt["state"]["step"], ckpt["state"]["best"]
+    elif ddp.main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(run_dir / "config.json", {**to_dict(cfg), "mpdiff_run": 1})
+        write_json_atomic(run_dir / "normalizer.json", norm.to_json())
+    metrics = _Metrics(run_dir / "metrics.jsonl", ddp.main, step if resume else None)
+    if ddp.main and not resume:
+        metrics.write({"step": 0, "kind": "info", "machine": machine_info(device), "windows": len(windows),
+                       "val_windows": len(val_windows) if val_windows else 0, "train_demos": len(train_demos),
+                       "val_demos": len(val_demos), "params": sum(p.numel() for p in policy.parameters())})
+
+    def checkpoint(name: str) -> None:
+        if not ddp.main:
+            return
+        state = {"step": step, "best": best, "scheduler": scheduler.state_dict(), "policy_name": cfg.policy_name}
+        save_checkpoint(run_dir / "checkpoints" / name, model=policy.state_dict(),
+                        ema=ema.state_dict(), optimizer=optimizer.state_dict(), rng=_rng_state(noise, device),
+                        state=state)
+
+    # -- the step loop -----------------------------------------------------------------------------------------
+    bar = tqdm(total=tc.steps, initial=step, desc=f"train {cfg.policy_name}", unit="step", dynamic_ncols=True,
+               disable=not (progress and ddp.main), mininterval=0.5)
+    window_loss, window_count, last_log = 0.0, 0, time.perf_counter()
+    epoch, order, position = None, None, 0
+    policy.train()
+    while step < tc.steps:
+        # batch: epoch e's order is fixed by (seed, e), so a resumed run sees the same batches
+        if epoch != step // batches_per_epoch:
+            epoch = step // batches_per_epoch
+            sampler.set_epoch(epoch)
+            order = torch.tensor(list(sampler), device=device)
+        position = step % batches_per_epoch
+        batch = windows.batch(order[position * batch_per_rank:(position + 1) * batch_per_rank])
+        # loss, backward, clip, step, EMA
+        loss = model(batch, generator=noise)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if tc.grad_clip:
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip)
+        optimizer.step()
+        scheduler.step()
+        ema.update_parameters(policy)
+        step += 1
+        bar.update(1)
+        window_loss += loss.detach()
+        window_count += 1
+        # log
+        if step % tc.log_every == 0 or step == tc.steps:
+            mean = float(window_loss) / window_count  # the only host sync of the loop
+            now = time.perf_counter()
+            metrics.write({"step": step, "kind": "train", "loss": mean, "lr": scheduler.get_last_lr()[0],
+                           "steps_per_s": window_count / max(now - last_log, 1e-9)})
+            bar.set_postfix(loss=f"{mean:.4f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
+            window_loss, window_count, last_log = 0.0, 0, now
+        # validate, evaluate, checkpoint
+        improved = False
+        if val_windows is not None and tc.val_every and (step % tc.val_every == 0 or step == tc.steps):
+            val = validate(ema.module, val_windows, o.batch_size, tc.seed + 7, tc.deviation_windows)
+            metrics.write({"step": step, "kind": "val", **val})
+            if eval_hook is None and -val["loss"] > best["score"]:
+                best, improved = {"score": -val["loss"], "step": step}, True
+        if eval_hook is not None and tc.eval_every and (step % tc.eval_every == 0 or step == tc.steps):
+            result = eval_hook(ema.module, norm, step)
+            metrics.write({"step": step, "kind": "eval", **result})
+            if result.get("score", -math.inf) > best["score"]:
+                best, improved = {"score": result["score"], "step": step}, True
+        if improved:
+            checkpoint("best")
+        if (tc.checkpoint_every and step % tc.checkpoint_every == 0) or step == tc.steps:
+            checkpoint("last")
+            if ddp.main:
+                plot_losses(metrics.records, run_dir / "loss.png")
+    bar.close()
+    if ddp.main and best["step"] is None:  # no validation ran: the last weights are the best we know
+        checkpoint("best")
+    return {"step": step, "records": metrics.records, "best": best}
