@@ -376,4 +376,11 @@ def train(cfg: RunConfig, run_dir: Path, *, demos: list | None = None, resume: b
     bar.close()
     if ddp.main and best["step"] is None:  # no validation ran: the last weights are the best we know
         checkpoint("best")
+    if ddp.world > 1:  # every replica must hold the same weights after data-parallel training
+        checksum = torch.stack([p.double().sum() for p in policy.parameters()]).sum().reshape(1)
+        gathered = [torch.zeros_like(checksum) for _ in range(ddp.world)]
+        dist.all_gather(gathered, checksum)
+        metrics.write({"step": step, "kind": "final", "world_size": ddp.world,
+                       "replicas_in_sync": all(bool(torch.equal(g, gathered[0])) for g in gathered)})
+        dist.destroy_process_group()
     return {"step": step, "records": metrics.records, "best": best}

@@ -1,0 +1,115 @@
+"""Training end to end on the authors' obstacle-avoidance demonstrations: the run directory, the agent in raw
+units, exact resume after SIGKILL, and data-parallel training with two processes."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import mpdiff
+from mpdiff.data.demos import load_demo
+from mpdiff.train import ema_decay, lr_factor
+
+OA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "obstacle_avoidance"
+TRAIN = [sys.executable, "-m", "mpdiff.cli", "train", "--data", str(OA), "--task", "oa", "--num-demos", "8",
+         "--preset", "tiny", "--no-progress"]
+
+
+def records(run: Path, kind: str) -> list[dict]:
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    return [r for r in map(json.loads, lines) if r.get("kind") == kind]
+
+
+def test_schedules_match_the_reference() -> None:
+    # reference-mpd.md §3.3: EMA decay 0.9944 at 1k steps, 0.999 from about 10k; cosine with linear warm-up
+    assert ema_decay(0, 0.999, 0.75) == 0.0
+    assert abs(ema_decay(1000, 0.9999, 0.75) - 0.9944) < 1e-4
+    assert ema_decay(20000, 0.999, 0.75) == 0.999
+    assert lr_factor(0, 500, 10_000) == 0 and lr_factor(250, 500, 10_000) == 0.5
+    assert lr_factor(500, 500, 10_000) == 1 and abs(lr_factor(5250, 500, 10_000) - 0.5) < 1e-12
+    assert lr_factor(10_000, 500, 10_000) == 0
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("runs") / "oa-mpd"
+    result = subprocess.run([*TRAIN, "--policy", "mpd", "--steps", "200", "--out", str(out)],
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    return out
+
+
+def test_run_directory_holds_config_metrics_plot_and_checkpoints(run: Path) -> None:
+    for name in ("config.json", "normalizer.json", "metrics.jsonl", "loss.png"):
+        assert (run / name).stat().st_size > 0
+    for ckpt in ("last", "best"):
+        for name in ("weights.safetensors", "training.safetensors", "state.json"):
+            assert (run / "checkpoints" / ckpt / name).exists()
+    train = records(run, "train")
+    assert train[-1]["step"] == 200 and train[-1]["loss"] < 0.5 * train[0]["loss"]
+    val = records(run, "val")
+    assert [r["step"] for r in val] == [100, 200] and all(np.isfinite(r["loss"]) for r in val)
+    config = json.loads((run / "config.json").read_text())
+    assert config["policy"]["prodmp"]["num_basis"] == 12 and abs(config["policy"]["dt"] - 1 / 30) < 1e-12
+
+
+def test_loaded_agent_acts_in_raw_units_within_the_demonstrations(run: Path) -> None:
+    agent = mpdiff.load(run)
+    demo = load_demo(OA / "trajectroy_00")
+    window = {k: v[20:23] for k, v in demo.arrays.items()}  # t_obs = 3 rows cut from a demonstration
+    chunk = agent.act(window, generator=torch.Generator().manual_seed(0))
+    assert chunk.shape == (12, 2)
+    lo, hi = demo.arrays["action"].min(0), demo.arrays["action"].max(0)
+    span = hi - lo
+    assert np.all(chunk > lo - 0.2 * span) and np.all(chunk < hi + 0.2 * span)
+    # the chunk continues from the previous commanded action (row 21): the first step is a small move
+    assert np.linalg.norm(chunk[0] - window["action"][1]) < 0.05  # metres; the arm moves < 1 cm per step here
+
+
+def test_sigkill_then_resume_reproduces_the_uninterrupted_losses(tmp_path: Path) -> None:
+    args = ["--policy", "mpd", "--steps", "300", "--checkpoint-every", "25", "--train.log_every=5",
+            "--train.val_every=50"]
+    straight, killed = tmp_path / "straight", tmp_path / "killed"
+    proc = subprocess.Popen([*TRAIN, *args, "--out", str(killed)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline:  # kill once it is past a checkpoint and between two others
+        done = records(killed, "train")[-1]["step"] if (killed / "metrics.jsonl").exists() and \
+            records(killed, "train") else 0
+        if done >= 135:
+            break
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    last = json.loads((killed / "checkpoints" / "last" / "state.json").read_text())["step"]
+    assert 125 <= last < 300, last
+    resumed = subprocess.run([*TRAIN[:4], "--resume", str(killed), "--no-progress"], capture_output=True,
+                             text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    result = subprocess.run([*TRAIN, *args, "--out", str(straight)], capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    a = [(r["step"], r["loss"]) for r in records(straight, "train")]
+    b = [(r["step"], r["loss"]) for r in records(killed, "train")]
+    assert a == b  # bit for bit: same batches, noise, dropout and optimiser state
+    assert [r["loss"] for r in records(straight, "val")] == [r["loss"] for r in records(killed, "val")]
+
+
+def test_two_process_data_parallel_training(tmp_path: Path) -> None:
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+         "-m", "mpdiff.cli", *TRAIN[3:], "--policy", "mpd", "--steps", "20", "--out", str(out), "--device", "cpu"],
+        capture_output=True, text=True, timeout=600, env=env)
+    assert result.returncode == 0, result.stderr[-3000:]
+    final = records(out, "final")
+    assert final and final[0]["replicas_in_sync"] and final[0]["world_size"] == 2
+    assert records(out, "train")[-1]["step"] == 20
+    mpdiff.load(out)  # rank 0 wrote a complete run
