@@ -20,8 +20,14 @@ class _Parser(argparse.ArgumentParser):
         raise InputError(f"{self.prog}: {message}")
 
 
-class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    pass
+class _Formatter(argparse.RawDescriptionHelpFormatter):
+    """Shows each option's default unless it is None or False (their help says what happens then)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if action.default not in (None, False, argparse.SUPPRESS) and "default" not in text and action.option_strings:
+            text += " (default: %(default)s)"
+        return text
 
 
 def _positive_int(text: str) -> int:
@@ -76,7 +82,7 @@ def _build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--num-demos", type=_positive_int, default=None, metavar="K",
                     help="use only the first K demonstrations in sorted order (all by default)")
     tr.add_argument("--seed", type=int, default=None, metavar="S", help="seed of split, order, noise and weights "
-                    "(default: 0)")
+                    "(default: the profile's, 0)")
     tr.add_argument("--out", default=None, metavar="RUN_DIR", help="run directory (default: runs/<task>-<policy>)")
     tr.add_argument("--resume", default=None, metavar="RUN_DIR",
                     help="continue RUN_DIR from its last checkpoint with its saved config")

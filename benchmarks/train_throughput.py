@@ -1,0 +1,85 @@
+"""Training throughput: the full training step against the bare forward/backward (issue 3).
+
+    python benchmarks/train_throughput.py [--presets paper cpu] [--policies mpd beso dp_t dp_c] [--steps 30]
+
+For each policy and preset, on the authors' obstacle-avoidance data (../shared/data/obstacle_avoidance):
+  bare: `policy.compute_loss(batch)` + `backward()` on one fixed batch (no data, optimiser or EMA);
+  full: `mpdiff.train.train` itself (batch gathering, forward, backward, AdamW, LR schedule, EMA, logging), its
+        steps/s read from the metrics.jsonl records (median over logging windows after the first), without
+        validation or checkpoints inside the timed windows.
+Prints samples/s of both and their ratio (the target: full within 10 % of bare), with the machine named.
+"""
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from mpdiff.runtime import machine_info, resolve_device
+from mpdiff.train import resolve_config, train
+
+OA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "obstacle_avoidance"
+
+
+def bare_step_time(cfg, demos, device, steps: int) -> float:
+    """Median seconds of compute_loss + backward on one fixed batch."""
+    from mpdiff.config import from_dict
+    from mpdiff.data.windows import fit_normalizer, make_windows
+    from mpdiff.policies.registry import POLICIES, build_policy
+
+    config_cls, _ = POLICIES[cfg.policy_name]
+    policy = build_policy(cfg.policy_name, from_dict(config_cls, cfg.policy)).to(device).train()
+    norm = fit_normalizer(demos, cfg.dataset)
+    windows = make_windows(demos, cfg.dataset, norm, policy.config.t_obs, policy.config.t_pred).to(device)
+    batch = windows.batch(torch.arange(policy.config.optim.batch_size, device=device) % len(windows))
+    g = torch.Generator(device=device).manual_seed(0)
+    times = []
+    for i in range(steps + 3):
+        start = time.perf_counter()
+        policy.zero_grad(set_to_none=True)
+        policy.compute_loss(batch, generator=g).backward()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        if i >= 3:
+            times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--presets", nargs="+", default=["paper", "cpu"])
+    parser.add_argument("--policies", nargs="+", default=["mpd", "beso", "dp_t", "dp_c"])
+    parser.add_argument("--steps", type=int, default=30, help="timed steps of each measurement")
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args()
+    device = resolve_device(args.device)
+    rows = []
+    print(machine_info(device))
+    for preset in args.presets:
+        for name in args.policies:
+            log_every = max(2, args.steps // 5)
+            cfg, demos = resolve_config(str(OA), name, preset, task="oa", steps=args.steps + log_every,
+                                        overrides={"train.val_every": 0, "train.checkpoint_every": 0,
+                                                   "train.log_every": log_every, "data.val_fraction": 0.0})
+            bare = bare_step_time(cfg, demos, device, args.steps)
+            with tempfile.TemporaryDirectory() as tmp:
+                out = train(cfg, Path(tmp) / "run", demos=demos, device=device, progress=False)
+            rates = [r["steps_per_s"] for r in out["records"] if r.get("kind") == "train"][1:]
+            full = 1.0 / statistics.median(rates)
+            batch = cfg.policy["optim"]["batch_size"]
+            row = {"policy": name, "preset": preset, "batch": batch, "bare_samples_per_s": batch / bare,
+                   "full_samples_per_s": batch / full, "full_over_bare_time": full / bare}
+            rows.append(row)
+            print(f"{name:<5} {preset:<6} batch {batch:>4}: bare {batch / bare:9.1f} samples/s, full "
+                  f"{batch / full:9.1f} samples/s, full/bare time {full / bare:.3f}", flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps({"machine": machine_info(device), "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
