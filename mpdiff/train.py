@@ -264,6 +264,7 @@ def train(cfg: RunConfig, run_dir: Path, *, demos: list | None = None, resume: b
     torch.manual_seed(tc.seed)
     if device.type == "cuda" and ddp.world > 1:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(device)
 
     # -- data and normaliser (fitted on the training demonstrations only) ---------------------------------------
     spec = cfg.dataset
@@ -282,7 +283,10 @@ def train(cfg: RunConfig, run_dir: Path, *, demos: list | None = None, resume: b
     o = policy.config.optim
     optimizer = torch.optim.AdamW(policy.param_groups(), lr=o.lr, betas=o.betas, eps=o.eps)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, o.warmup_steps, tc.steps))
-    model = torch.nn.parallel.DistributedDataParallel(policy) if ddp.world > 1 else policy
+    model = policy
+    if ddp.world > 1:
+        ids = [device.index] if device.type == "cuda" else None
+        model = torch.nn.parallel.DistributedDataParallel(policy, device_ids=ids)
     batch_per_rank = max(1, o.batch_size // ddp.world)
     sampler = DistributedSampler(range(len(windows)), num_replicas=ddp.world, rank=ddp.rank, shuffle=True,
                                  seed=tc.seed, drop_last=len(windows) >= ddp.world)
