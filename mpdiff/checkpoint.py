@@ -91,11 +91,14 @@ def load_checkpoint(folder: Path, *, training: bool = True) -> dict[str, Any]:
     for name in needed:
         if not (folder / name).exists():
             raise InputError(f"{folder / name}: missing checkpoint file")
-    try:
-        weights = load_file(str(folder / WEIGHTS))
-        extra = load_file(str(folder / TRAINING)) if training else {}
-    except (SafetensorError, OSError, ValueError) as e:
-        raise InputError(f"{folder}: corrupt checkpoint tensors: {e}") from e
+    def tensors(name: str) -> dict[str, torch.Tensor]:
+        try:
+            return load_file(str(folder / name))
+        except (SafetensorError, OSError, ValueError) as e:
+            raise InputError(f"{folder / name}: corrupt checkpoint tensors: {' '.join(str(e).split())}") from e
+
+    weights = tensors(WEIGHTS)
+    extra = tensors(TRAINING) if training else {}
     try:
         state = json.loads((folder / STATE).read_text())
     except (OSError, json.JSONDecodeError) as e:

@@ -144,7 +144,7 @@ def _cmd_train(args: argparse.Namespace, extra: list[str]) -> int:
         run_dir = Path(args.out or f"runs/{args.task or Path(args.data).name}-{args.policy}")
         if (run_dir / "config.json").exists():
             raise InputError(f"--out: {run_dir} already holds a run; use --resume {run_dir} or another --out")
-    print(json.dumps({"run_dir": str(run_dir), "device": str(device), **to_dict(cfg)}, indent=1), file=sys.stderr)
+    print(json.dumps({"run_dir": str(run_dir), "device": str(device), **to_dict(cfg)}, indent=1), flush=True)
     result = train(cfg, run_dir, demos=demos, resume=bool(args.resume), device=device,
                    progress=not args.no_progress)
     vals = [r for r in result["records"] if r.get("kind") == "val"]

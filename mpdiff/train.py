@@ -92,7 +92,7 @@ def resolve_config(data: str, policy_name: str, preset: str = "cpu", task: str |
     over = nested(overrides or {})
     spec = load_spec(Path(data), task)
     if "data" in over:
-        spec = from_dict(DatasetSpec, merge(to_dict(spec), over.pop("data")))
+        spec = from_dict(DatasetSpec, merge(to_dict(spec), over.pop("data")), prefix="data.")
     task_presets = load_preset("tasks.yaml").get(task or "", {})
     train_values = merge(load_preset("train.yaml")[preset], task_presets.get("train", {}).get(preset, {}))
     train_values = merge(train_values, over.pop("train", {}))
@@ -100,7 +100,7 @@ def resolve_config(data: str, policy_name: str, preset: str = "cpu", task: str |
         train_values["steps"] = steps
     if seed is not None:
         train_values["seed"] = seed
-    train_cfg = from_dict(TrainConfig, train_values)
+    train_cfg = from_dict(TrainConfig, train_values, prefix="train.")
 
     demos = load_demos(Path(data), spec.stored_keys, spec.image_keys, num_demos)
     obs_dim = sum(int(demos[0].arrays[spec.velocities.get(k, k)][0].size)
@@ -296,10 +296,17 @@ def train(cfg: RunConfig, run_dir: Path, *, demos: list | None = None, resume: b
     # -- resume ------------------------------------------------------------------------------------------------
     step, best = 0, {"score": -math.inf, "step": None}
     if resume:
-        ckpt = load_checkpoint(run_dir / "checkpoints" / "last")
-        policy.load_state_dict(ckpt["model"])
-        ema.load_state_dict(ckpt["ema"])
-        optimizer.load_state_dict(ckpt["optimizer"])
+        last = run_dir / "checkpoints" / "last"
+        ckpt = load_checkpoint(last)
+        if ckpt["state"].get("policy_name") != cfg.policy_name:
+            raise InputError(f"{last}: a checkpoint of policy {ckpt['state'].get('policy_name')!r}, but the run "
+                             f"is {cfg.policy_name!r}")
+        try:
+            policy.load_state_dict(ckpt["model"])
+            ema.load_state_dict(ckpt["ema"])
+            optimizer.load_state_dict(ckpt["optimizer"])
+        except (RuntimeError, ValueError, KeyError) as e:
+            raise InputError(f"{last}: does not fit the run's config: {str(e).splitlines()[0]}") from e
         scheduler.load_state_dict(ckpt["state"]["scheduler"])
         torch.set_rng_state(ckpt["rng"]["torch"])
         noise.set_state(ckpt["rng"]["noise"])
