@@ -281,7 +281,8 @@ def train(cfg: RunConfig, run_dir: Path, *, demos: list | None = None, resume: b
     policy = build_policy(cfg.policy_name, from_dict(config_cls, cfg.policy)).to(device)
     ema = make_ema(policy)
     o = policy.config.optim
-    optimizer = torch.optim.AdamW(policy.param_groups(), lr=o.lr, betas=o.betas, eps=o.eps)
+    # fused: one kernel over all parameters instead of a loop of small ones (about 10 % of a CPU step for DP-C)
+    optimizer = torch.optim.AdamW(policy.param_groups(), lr=o.lr, betas=o.betas, eps=o.eps, fused=True)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, o.warmup_steps, tc.steps))
     model = policy
     if ddp.world > 1:

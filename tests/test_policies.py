@@ -187,13 +187,14 @@ def test_last_token_readout_equals_full_computation() -> None:
 
 
 @pytest.mark.parametrize("name", ["mpd", "beso", "dp_t"])
-def test_conditions_computed_for_all_levels_at_once_equal_those_computed_per_call(name: str) -> None:
+def test_conditions_computed_for_all_levels_at_once_give_the_same_network_output(name: str) -> None:
+    # In eval mode the batched conditions also take the absorbed inference form of the cross-attention.
     policy = mpdiff.make_policy(name, obs_dim=3, action_dim=2, preset="tiny").eval()
     obs = torch.randn(5, policy.config.t_obs, 3)
-    levels = torch.tensor([10.0, 0.7, 0.05])
+    x = torch.randn(5, policy.config.horizon, 2)
+    levels = torch.tensor([0.576, -0.087, -0.749])  # MPD's c_noise values
     batched = batched_conditions(policy.net, levels, obs)
+    assert len(batched[0][0]) == 3  # absorbed: score map, score bias, value map
     for i, level in enumerate(levels):
-        single = policy.net.condition(level.expand(5), obs)
-        for (k1, v1), (k2, v2) in zip(batched[i], single, strict=True):
-            torch.testing.assert_close(k1, k2, rtol=1e-5, atol=1e-6)
-            torch.testing.assert_close(v1, v2, rtol=1e-5, atol=1e-6)
+        plain = policy.net(x, level.expand(5), obs)
+        torch.testing.assert_close(policy.net(x, None, None, cond=batched[i]), plain, rtol=1e-5, atol=1e-6)

@@ -17,7 +17,7 @@ from torch import Tensor, nn
 
 from mpdiff.nets.embeddings import SigmaEmbedding
 
-Cond = list[tuple[Tensor, Tensor]]  # per decoder layer: keys and values of the condition memory
+Cond = list[tuple[Tensor, ...]]  # per decoder layer: the condition memory's keys and values (or absorbed form)
 
 
 @dataclass(frozen=True)
@@ -67,8 +67,13 @@ class SelfAttention(nn.Module):
 
 
 class CrossAttention(nn.Module):
-    """Multi-head attention of x (B, T, E) over a memory (B, S, E), given as its keys and values (`memory_kv`)
-    so that they can be computed once for several calls; mask (T, S) boolean, True = may attend."""
+    """Multi-head attention of x (B, T, E) over a memory (B, S, E); mask (T, S) boolean, True = may attend.
+
+    The memory enters as `memory_kv(memory)`, its keys and values, so that it can be computed once for several
+    calls. For inference `absorb` also folds the query and output projections into those keys and values
+    (scores = x (W_q k^T) + b_q k^T, out = A (v W_o^T) + b_o per head): with a memory of 1 + t_obs tokens this
+    replaces two E x E matrix products per token by products with E x (heads S) matrices. Same maths, other
+    rounding (about 1e-7 relative)."""
 
     def __init__(self, d_model: int, n_heads: int, dropout: float) -> None:
         super().__init__()
@@ -83,8 +88,27 @@ class CrossAttention(nn.Module):
         k, v = self.key_value(memory).view(B, S, 2, self.n_heads, E // self.n_heads).permute(2, 0, 3, 1, 4)
         return k, v
 
-    def forward(self, x: Tensor, kv: tuple[Tensor, Tensor], mask: Tensor | None = None) -> Tensor:
+    def absorb(self, kv: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+        """Keys and values (B, nh, S, hs) -> score map (B, E, nh S), score bias (B, 1, nh S) and value map
+        (B, nh S, E), the attention scale included."""
+        k, v = kv
+        B, nh, S, hs = k.shape
+        w_q = self.query.weight.view(nh, hs, -1)  # (nh, hs, E): rows of head h
+        score_map = torch.einsum("hde,bhsd->behs", w_q, k).reshape(B, -1, nh * S) / hs**0.5
+        score_bias = torch.einsum("hd,bhsd->bhs", self.query.bias.view(nh, hs), k).reshape(B, 1, nh * S) / hs**0.5
+        w_o = self.proj.weight.view(-1, nh, hs)  # (E, nh, hs): columns of head h
+        value_map = torch.einsum("bhsd,ehd->bhse", v, w_o).reshape(B, nh * S, -1)
+        return score_map, score_bias, value_map
+
+    def forward(self, x: Tensor, kv: tuple[Tensor, ...], mask: Tensor | None = None) -> Tensor:
+        """x (B, T, E) and `memory_kv` (training or inference) or `absorb` (inference) of the memory -> (B, T, E)."""
         B, T, E = x.shape
+        if len(kv) == 3:
+            score_map, score_bias, value_map = kv
+            scores = (torch.baddbmm(score_bias, x, score_map)).view(B, T, self.n_heads, -1)  # (B, T, nh, S)
+            if mask is not None:
+                scores = scores.masked_fill(~mask[:, None], float("-inf"))
+            return torch.baddbmm(self.proj.bias, scores.softmax(-1).view(B, T, -1), value_map)
         q = self.query(x).view(B, T, self.n_heads, E // self.n_heads).transpose(1, 2)  # (B, nh, T, hs)
         p = self.dropout if self.training else 0.0
         y = F.scaled_dot_product_attention(q, *kv, attn_mask=mask, dropout_p=p)
@@ -104,7 +128,7 @@ class DecoderBlock(nn.Module):
                                  nn.Linear(cfg.ff_factor * E, E))
         self.drop = nn.Dropout(p)
 
-    def forward(self, x: Tensor, kv: tuple[Tensor, Tensor], memory_mask: Tensor | None,
+    def forward(self, x: Tensor, kv: tuple[Tensor, ...], memory_mask: Tensor | None,
                 last_only: bool = False) -> Tensor:
         """x (B, T, E), kv the memory's keys and values (cross_attn.memory_kv) -> (B, T, E), or (B, 1, E) for
         the last token alone."""
@@ -172,13 +196,17 @@ class CausalTransformer(nn.Module):
         if readout == "all":
             _init_weights(self.head)
 
-    def condition(self, c_noise: Tensor, obs: Tensor) -> Cond:
-        """The cross-attention keys and values of every layer for noise level c_noise (B,) and observation
-        tokens obs (B, t_obs, cond_dim): what `forward` needs besides x, computable for several levels at once."""
+    def condition(self, c_noise: Tensor, obs: Tensor, absorbed: bool = False) -> Cond:
+        """The cross-attention memory of every layer for noise level c_noise (B,) and observation tokens
+        obs (B, t_obs, cond_dim): what `forward` needs besides x, computable for several levels at once.
+        absorbed: in the inference form of CrossAttention.absorb."""
         sigma_token = self.sigma_emb(c_noise)[:, None]  # (B, 1, E)
         cond = torch.cat([sigma_token, self.obs_emb(obs)], dim=1) + self.cond_pos  # (B, 1 + t_obs, E)
         memory = self.cond_encoder(self.drop(cond))
-        return [block.cross_attn.memory_kv(memory) for block in self.blocks]
+        kvs = [block.cross_attn.memory_kv(memory) for block in self.blocks]
+        if absorbed:
+            return [block.cross_attn.absorb(kv) for block, kv in zip(self.blocks, kvs, strict=True)]
+        return kvs
 
     def forward(self, x: Tensor, c_noise: Tensor, obs: Tensor, *, cond: Cond | None = None) -> Tensor:
         """x (B, H, D) scaled noisy actions, c_noise (B,), obs (B, t_obs, cond_dim) ->
@@ -200,8 +228,9 @@ def batched_conditions(net: CausalTransformer, c_noise: Tensor, obs: Tensor) -> 
     """`net.condition` for K noise levels c_noise (K,) and one observation batch (B, t_obs, cond_dim), in one
     batched pass (each weight is read once, not K times). Returns K conditions for batch B."""
     K, B = c_noise.shape[0], obs.shape[0]
-    both = net.condition(c_noise.repeat_interleave(B), obs.repeat(K, *([1] * (obs.dim() - 1))))  # K B rows
-    return [[(k[i * B:(i + 1) * B], v[i * B:(i + 1) * B]) for k, v in both] for i in range(K)]
+    both = net.condition(c_noise.repeat_interleave(B), obs.repeat(K, *([1] * (obs.dim() - 1))),  # K B rows
+                         absorbed=not net.training)
+    return [[tuple(t[i * B:(i + 1) * B] for t in layer) for layer in both] for i in range(K)]
 
 
 def _init_weights(module: nn.Module) -> None:
