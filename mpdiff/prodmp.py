@@ -23,6 +23,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from mpdiff.checks import check_tensor
+
 _MAX_TIME_FACTOR = 6.0  # decode times may reach 6 tau, as in the reference's tables (reference-mpd.md §1.6)
 _PANEL_WIDTH = 1.0 / 256  # quadrature panel width in s; the narrowest basis (N 12) spans about 0.01 in s
 _GAUSS_NODES, _GAUSS_WEIGHTS = np.polynomial.legendre.leggauss(8)
@@ -255,23 +257,15 @@ class ProDMP:
 
     # -- decode and fit ---------------------------------------------------------------------------------------
 
-    def _check(self, name: str, tensor: Tensor, shape: tuple[int, ...], shape_text: str) -> None:
-        if not isinstance(tensor, Tensor):
-            raise TypeError(f"{name} must be a torch.Tensor of shape {shape_text}, got {type(tensor).__name__}")
-        if not tensor.is_floating_point():
-            raise ValueError(f"{name} must be a floating-point tensor of shape {shape_text}, got {tensor.dtype}")
-        if tuple(tensor.shape) != shape:
-            raise ValueError(f"{name} must have shape {shape_text} = {shape}, got {tuple(tensor.shape)}")
-
     def _check_inputs(self, params: Tensor | None, init_pos: Tensor, init_vel: Tensor, times: Tensor | None) -> int:
         if not isinstance(init_pos, Tensor) or init_pos.dim() != 2:
             raise ValueError(f"init_pos must be a tensor of shape (B, D={self.num_dof}), got "
                              f"{tuple(init_pos.shape) if isinstance(init_pos, Tensor) else type(init_pos).__name__}")
         batch = init_pos.shape[0]
-        self._check("init_pos", init_pos, (batch, self.num_dof), f"(B, D={self.num_dof})")
-        self._check("init_vel", init_vel, (batch, self.num_dof), f"(B, D={self.num_dof})")
+        check_tensor("init_pos", init_pos, (batch, self.num_dof), f"(B, D={self.num_dof})")
+        check_tensor("init_vel", init_vel, (batch, self.num_dof), f"(B, D={self.num_dof})")
         if params is not None:
-            self._check("params", params, (batch, self.num_params), f"(B, P={self.num_params})")
+            check_tensor("params", params, (batch, self.num_params), f"(B, P={self.num_params})")
             for name, x in (("init_pos", init_pos), ("init_vel", init_vel)):
                 if x.dtype != params.dtype or x.device != params.device:
                     raise ValueError(f"{name} must have the dtype and device of params ({params.dtype}, "
@@ -336,7 +330,7 @@ class ProDMP:
         """
         batch = self._check_inputs(None, init_pos, init_vel, times)
         steps = self.traj_steps if times is None else times.shape[-1]
-        self._check("traj", traj, (batch, steps, self.num_dof), f"(B, T={steps}, D={self.num_dof})")
+        check_tensor("traj", traj, (batch, steps, self.num_dof), f"(B, T={steps}, D={self.num_dof})")
         basis = self._basis_tensor(times, torch.float64, traj.device)[..., :steps, :]  # positions only
         h, h_init = basis[..., : self.num_basis + 1], basis[..., self.num_basis + 1 :]
         init = torch.stack([init_pos, init_vel], dim=1).double()  # (B, 2, D)

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
+from mpdiff.checks import check_tensor
 from mpdiff.nets.groups import decay_groups
 from mpdiff.nets.transformer import Cond, batched_conditions
 
@@ -125,20 +126,12 @@ class Policy(nn.Module):
 
     # -- checks ---------------------------------------------------------------------------------------------
 
-    def _check(self, name: str, x: Tensor, shape: tuple, text: str) -> None:
-        if not isinstance(x, Tensor):
-            raise TypeError(f"{name} must be a torch.Tensor of shape {text}, got {type(x).__name__}")
-        if not x.is_floating_point():
-            raise ValueError(f"{name} must be a floating-point tensor of shape {text}, got dtype {x.dtype}")
-        if tuple(x.shape) != shape:
-            raise ValueError(f"{name} must have shape {text} = {shape}, got {tuple(x.shape)}")
-
     def _check_inputs(self, obs: Tensor, init_pos: Tensor, init_vel: Tensor) -> int:
         c = self.config
         batch = obs.shape[0] if isinstance(obs, Tensor) and obs.dim() == 3 else -1
-        self._check("obs", obs, (batch, c.t_obs, c.obs_dim), f"(B, t_obs={c.t_obs}, O={c.obs_dim})")
-        self._check("init_pos", init_pos, (batch, c.action_dim), f"(B, D={c.action_dim})")
-        self._check("init_vel", init_vel, (batch, c.action_dim), f"(B, D={c.action_dim})")
+        check_tensor("obs", obs, (batch, c.t_obs, c.obs_dim), f"(B, t_obs={c.t_obs}, O={c.obs_dim})")
+        check_tensor("init_pos", init_pos, (batch, c.action_dim), f"(B, D={c.action_dim})")
+        check_tensor("init_vel", init_vel, (batch, c.action_dim), f"(B, D={c.action_dim})")
         return batch
 
     def _check_batch(self, batch: dict[str, Tensor]) -> int:
@@ -147,7 +140,7 @@ class Policy(nn.Module):
             raise ValueError(f"batch is missing key(s) {missing}; expected {list(BATCH_KEYS)}")
         size = self._check_inputs(batch["obs"], batch["init_pos"], batch["init_vel"])
         c = self.config
-        self._check("batch['action']", batch["action"], (size, c.window, c.action_dim),
+        check_tensor("batch['action']", batch["action"], (size, c.window, c.action_dim),
                     f"(B, t_obs - 1 + t_pred={c.window}, D={c.action_dim})")
         return size
 
