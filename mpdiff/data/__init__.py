@@ -1,0 +1,1 @@
+"""Demonstrations on disk, dataset descriptions, normalisation and training windows."""

@@ -1,0 +1,57 @@
+"""`mpdiff info`: what a folder of demonstrations holds."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from mpdiff.data.demos import load_demos
+from mpdiff.data.spec import load_spec
+from mpdiff.errors import InputError
+
+
+def dataset_summary(root: Path, task: str | None, t_obs: int, t_pred: int) -> dict:
+    """Demonstration count and lengths, every key's shape, dtype and range, and the window count."""
+    demos = load_demos(root)  # every key, so that a broken file anywhere is reported
+    spec = load_spec(root, task) if task is not None or (Path(root) / "dataset.yaml").exists() else None
+    lengths = np.array([len(d) for d in demos])
+    window = t_obs + t_pred - 1
+    keys = {}
+    for key in demos[0].arrays:
+        if any(key not in d.arrays for d in demos):
+            missing = next(d.path for d in demos if key not in d.arrays)
+            raise InputError(f"{missing}: missing key {key!r} that {demos[0].path.name} has")
+        data = np.concatenate([d.arrays[key].reshape(len(d), -1) for d in demos]).astype(np.float64)
+        keys[key] = {"shape": list(demos[0].arrays[key].shape[1:]), "dtype": str(demos[0].arrays[key].dtype),
+                     "min": data.min(0).tolist(), "max": data.max(0).tolist()}
+    return {
+        "path": str(root), "demos": len(demos), "steps": int(lengths.sum()),
+        "length": {"min": int(lengths.min()), "mean": float(lengths.mean()), "max": int(lengths.max())},
+        "keys": keys, "t_obs": t_obs, "t_pred": t_pred, "window": window,
+        "windows": int(np.clip(lengths - window + 1, 0, None).sum()),
+        "too_short": [d.path.name for d in demos if len(d) < window],
+        "spec": None if spec is None else {"dt": spec.dt, "obs_keys": list(spec.obs_keys),
+                                           "action_key": spec.action_key, "normalization": spec.normalization},
+    }
+
+
+def format_summary(s: dict) -> str:
+    """The summary as aligned text."""
+    length = s["length"]
+    lines = [f"{s['path']}: {s['demos']} demonstrations, {s['steps']} steps "
+             f"(length {length['min']} / {length['mean']:.1f} / {length['max']} min / mean / max)"]
+    if s["spec"]:
+        sp = s["spec"]
+        lines.append(f"description: dt {sp['dt']:.4g} s, observations {', '.join(sp['obs_keys'])}, "
+                     f"actions {sp['action_key']}, normalisation {sp['normalization']}")
+    else:
+        lines.append("description: none (add a dataset.yaml or pass --task)")
+    lines.append(f"windows of t_obs + t_pred - 1 = {s['window']} steps: {s['windows']}"
+                 + (f" ({len(s['too_short'])} demonstrations too short)" if s["too_short"] else ""))
+    lines.append(f"{'key':<18} {'shape':<10} {'dtype':<8} range per feature")
+    for key, k in s["keys"].items():
+        ranges = ", ".join(f"[{lo:.4g}, {hi:.4g}]" for lo, hi in list(zip(k["min"], k["max"], strict=True))[:4])
+        more = " ..." if len(k["min"]) > 4 else ""
+        lines.append(f"{key:<18} {str(tuple(k['shape'])):<10} {k['dtype']:<8} {ranges}{more}")
+    return "\n".join(lines)
