@@ -22,7 +22,7 @@ import torch
 from mpdiff.runtime import machine_info, resolve_device
 from mpdiff.train import resolve_config, train
 
-OA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "obstacle_avoidance"
+OA = Path(__file__).resolve().parents[2] / "shared" / "data" / "obstacle_avoidance"
 
 
 def bare_step_time(cfg, demos, device, steps: int) -> float:

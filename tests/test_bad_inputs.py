@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from paths import OA
 
 import mpdiff
 from mpdiff.cli import main
 
-OA = Path("/work/shared/data/obstacle_avoidance")
 DEMO = "trajectroy_01"  # the demonstration that gets broken
 
 pytestmark = pytest.mark.skipif(not OA.is_dir(), reason=f"{OA} (the OA demonstrations) is not here")

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from paths import OA
 
 from mpdiff.cli import main
 from mpdiff.data.demos import load_demo, load_demos
@@ -24,7 +25,6 @@ from mpdiff.data.normalize import Normalizer
 from mpdiff.data.spec import DatasetSpec, load_spec
 from mpdiff.data.windows import fit_normalizer, make_windows, split_demos
 
-OA = Path("/work/shared/data/obstacle_avoidance")
 T_OBS, T_PRED = 3, 12
 WINDOW = T_OBS + T_PRED - 1  # 14
 KEYS = ("agent_pos", "action")

@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from paths import OA
 
 import mpdiff
 from mpdiff.data.demos import load_demo
 from mpdiff.train import ema_decay, lr_factor
 
-OA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "obstacle_avoidance"
 TRAIN = [sys.executable, "-m", "mpdiff.cli", "train", "--data", str(OA), "--task", "oa", "--num-demos", "8",
          "--preset", "tiny", "--no-progress"]
 
