@@ -1,0 +1,30 @@
+"""Simulated tasks in MuJoCo, as gymnasium environments. Envs know nothing of policies.
+
+`import mpdiff.envs` registers them: gymnasium.make("mpdiff/BimanualTissueManipulation-v0"), or
+mpdiff.envs.make("btm").
+"""
+
+from __future__ import annotations
+
+import os
+
+# Offscreen rendering needs a headless OpenGL backend, chosen before mujoco is first imported; EGL works on
+# plain CPU machines (Mesa llvmpipe). A value set by the user wins.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium  # noqa: E402
+
+ENVS = {
+    "btm": ("mpdiff/BimanualTissueManipulation-v0", "mpdiff.envs.btm:BimanualTissueManipulationEnv", 150),
+}
+
+for _short, (_id, _entry, _steps) in ENVS.items():
+    if _id not in gymnasium.registry:
+        gymnasium.register(_id, entry_point=_entry, max_episode_steps=_steps)
+
+
+def make(name: str, **kwargs) -> gymnasium.Env:
+    """gymnasium.make for a short task name (btm), with its registered time limit."""
+    if name not in ENVS:
+        raise ValueError(f"unknown task {name!r}; known: {', '.join(ENVS)}")
+    return gymnasium.make(ENVS[name][0], **kwargs)
