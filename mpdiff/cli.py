@@ -91,6 +91,20 @@ def _build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--device", default="auto", metavar="DEV", help="auto (cuda when present), cpu or cuda")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
 
+    demos = sub.add_parser(
+        "demos", formatter_class=_Formatter, help="record scripted demonstrations of a simulated task",
+        description="Run the task's scripted demonstrator (human-like: velocity-limited, delayed, several"
+                    " strategies) and write one folder per successful demonstration, one .npz per key, plus a"
+                    " dataset.yaml that mpdiff train reads. Failed episodes are retried with a new seed.",
+        epilog="example:\n  mpdiff demos --task btm --num 150 --out data/btm --workers 2")
+    demos.add_argument("--task", required=True, choices=("btm",), metavar="TASK", help="task: btm")
+    demos.add_argument("--num", type=_positive_int, required=True, metavar="N", help="demonstrations to record")
+    demos.add_argument("--out", required=True, metavar="DIR", help="new (or empty) folder for the demonstrations")
+    demos.add_argument("--seed", type=int, default=0, metavar="S", help="demonstration i starts from reset seed S + i")
+    demos.add_argument("--workers", type=_positive_int, default=1, metavar="K", help="parallel processes")
+    demos.add_argument("--images", action="store_true", help="also store 256x256 RGB frames (rgb.npz)")
+    demos.add_argument("--no-progress", action="store_true", help="no progress bar")
+
     info = sub.add_parser(
         "info", formatter_class=_Formatter, help="summarise a folder of demonstrations",
         description="Demonstrations, lengths, keys with shapes, dtypes and ranges, and the number of training"
@@ -156,6 +170,19 @@ def _cmd_train(args: argparse.Namespace, extra: list[str]) -> int:
     return 0
 
 
+def _cmd_demos(args: argparse.Namespace, extra: list[str]) -> int:
+    from mpdiff.envs.record import record_demos
+
+    if extra:
+        raise InputError(f"unrecognized arguments: {' '.join(extra)}")
+    summary = record_demos(args.task, args.num, Path(args.out), args.seed, args.workers, args.images,
+                           progress=not args.no_progress)
+    print(f"{summary['demos']} demonstrations -> {args.out} ({summary['failed_attempts']} failed attempts retried,"
+          f" expert success rate {summary['success_rate']:.0%}, mean {summary['mean_steps']:.1f} steps, "
+          f"strategies {summary['strategies']})")
+    return 0 if not summary["missing"] else 1
+
+
 def _cmd_info(args: argparse.Namespace, extra: list[str]) -> int:
     from mpdiff.data.info import dataset_summary, format_summary
 
@@ -196,7 +223,7 @@ def _cmd_latency(args: argparse.Namespace, extra: list[str]) -> int:
     return 0
 
 
-COMMANDS = {"latency": _cmd_latency, "train": _cmd_train, "info": _cmd_info}
+COMMANDS = {"latency": _cmd_latency, "train": _cmd_train, "info": _cmd_info, "demos": _cmd_demos}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -217,6 +217,22 @@ class BimanualTissueManipulationEnv(gym.Env):
             "left_tip": tips["left"], "right_tip": tips["right"],
         }
 
+    def get_state(self) -> dict:
+        """Everything `set_state` needs to continue exactly from here (physics and commanded states)."""
+        state = np.zeros(mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_INTEGRATION))
+        mujoco.mj_getState(self.model, self.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+        return {"physics": state, "pd": {s: p.copy() for s, p in self.pd.items()},
+                "pd_velocity": {s: v.copy() for s, v in self.pd_velocity.items()},
+                "distances": self._distances.copy()}
+
+    def set_state(self, state: dict) -> None:
+        """Restore a `get_state` snapshot of this episode."""
+        mujoco.mj_setState(self.model, self.data, state["physics"], mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(self.model, self.data)
+        self.pd = {s: p.copy() for s, p in state["pd"].items()}
+        self.pd_velocity = {s: v.copy() for s, v in state["pd_velocity"].items()}
+        self._distances = state["distances"].copy()
+
     # -- gymnasium API --------------------------------------------------------------------------------------
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:

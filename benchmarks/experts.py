@@ -1,0 +1,44 @@
+"""Scripted demonstrators: success rate over 50 seeded episodes and what they do (issue 4).
+
+    python benchmarks/experts.py [--task btm] [--episodes 50]
+
+Episode i starts from reset seed i and draws its style (strategy, gain, delay, ...) from default_rng(i).
+"""
+
+import argparse
+import time
+from collections import Counter
+
+import numpy as np
+
+from mpdiff.envs.btm import BimanualTissueManipulationEnv
+from mpdiff.envs.experts.btm import BTMExpert
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--task", default="btm", choices=["btm"])
+    parser.add_argument("--episodes", type=int, default=50)
+    args = parser.parse_args()
+    env = BimanualTissueManipulationEnv()
+    successes, lengths, strategies = 0, [], Counter()
+    start = time.perf_counter()
+    for seed in range(args.episodes):
+        obs, _ = env.reset(seed=seed)
+        expert = BTMExpert(env, np.random.default_rng(seed))
+        for step in range(150):
+            obs, _, terminated, truncated, info = env.step(expert.act(obs))
+            if terminated or truncated:
+                break
+        successes += info["is_success"]
+        lengths.append(step + 1)
+        strategies[expert.style.strategy, info["is_success"]] += 1
+    elapsed = time.perf_counter() - start
+    print(f"{args.task}: {successes}/{args.episodes} successful ({successes / args.episodes:.0%}), episode length "
+          f"{np.min(lengths)} / {np.mean(lengths):.1f} / {np.max(lengths)} steps (min / mean / max), "
+          f"{elapsed / args.episodes:.2f} s per episode")
+    print("strategy, success -> episodes:", dict(strategies))
+
+
+if __name__ == "__main__":
+    main()

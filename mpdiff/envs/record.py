@@ -1,0 +1,144 @@
+"""Recording scripted demonstrations in the authors' layout (one folder per demonstration, one .npz per key)
+with a `dataset.yaml` that `mpdiff train` reads: `mpdiff demos --task btm --num N --out DIR`.
+
+Row k of every key belongs to control step k: the observation before the action, the action commanded at
+step k (absolute, raw units; it leads the next observation's commanded state by one step), and the tissue's
+node velocities at that moment (for the tissue-acceleration metric).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import yaml
+from tqdm import tqdm
+
+from mpdiff.errors import InputError
+from mpdiff.io import write_bytes_atomic
+
+TASKS = ("btm",)
+RETRY_SEED_OFFSET = 1_000_003  # attempt a of episode i uses seed + i + a * offset
+MAX_ATTEMPTS = 5
+
+DATASETS = {
+    "btm": {
+        "dt": 0.1,
+        "obs_keys": ["left_pd_state", "right_pd_state", "left_pd_velocity", "right_pd_velocity",
+                     "target_positions_in_image", "marker_positions_in_image"],
+        "action_key": "action",
+        "velocities": {"left_pd_velocity": "left_pd_state", "right_pd_velocity": "right_pd_state"},
+        "normalization": "minmax",
+        "val_fraction": 0.1,
+    },
+}
+
+
+def record_episode(task: str, seed: int, images: bool = False) -> tuple[dict[str, np.ndarray] | None, dict]:
+    """One expert episode from reset seed `seed`: the arrays to store (None if it failed) and a summary."""
+    from mpdiff.envs.btm import BimanualTissueManipulationEnv
+    from mpdiff.envs.experts.btm import BTMExpert
+
+    if task != "btm":
+        raise InputError(f"--task: demonstrations exist for {', '.join(TASKS)}, not {task!r}")
+    env = BimanualTissueManipulationEnv(render_mode="rgb_array" if images else None)
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    expert = BTMExpert(env, rng)
+    rows: dict[str, list] = {}
+    info = {"is_success": False}
+    for step in range(150):
+        action = expert.act(obs)
+        row = {**obs, "action": action, "left_pd_state_action": action[:2], "right_pd_state_action": action[2:],
+               "tissue_velocities": env.node_velocities(), "time": np.array(step * 0.1)}
+        if images:
+            row["rgb"] = env.render()
+        for key, value in row.items():
+            rows.setdefault(key, []).append(np.asarray(value))
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    env.close()
+    summary = {"seed": seed, "steps": step + 1, "success": bool(info["is_success"]), "strategy": expert.style.strategy}
+    if not info["is_success"]:
+        return None, summary
+    arrays = {k: np.stack(v) for k, v in rows.items()}
+    arrays["rgb"] = arrays["rgb"].astype(np.uint8) if images else None
+    return {k: v for k, v in arrays.items() if v is not None}, summary
+
+
+def _record_with_retries(args: tuple[str, int, int, bool]) -> tuple[int, dict | None, list[dict]]:
+    task, index, seed, images = args
+    attempts = []
+    for attempt in range(MAX_ATTEMPTS):
+        arrays, summary = record_episode(task, seed + index + attempt * RETRY_SEED_OFFSET, images)
+        attempts.append(summary)
+        if arrays is not None:
+            return index, arrays, attempts
+    return index, None, attempts
+
+
+def write_demo(folder: Path, arrays: dict[str, np.ndarray]) -> None:
+    """One demonstration folder, written under a temporary name and renamed into place."""
+    tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}."))
+    try:
+        for key, value in arrays.items():
+            np.savez_compressed(tmp / f"{key}.npz", value)
+        tmp.chmod(0o755)
+        tmp.rename(folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def record_demos(task: str, num: int, out: Path, seed: int = 0, workers: int = 1, images: bool = False,
+                 progress: bool = True) -> dict:
+    """Record `num` successful expert demonstrations of `task` into `out` (which must not hold data yet).
+
+    Episode i starts from reset seed seed + i; a failed episode is retried with another seed (up to 5 times)
+    and counted. Returns a summary: successes, failures, strategies, steps."""
+    if task not in TASKS:
+        raise InputError(f"--task: demonstrations exist for {', '.join(TASKS)}, not {task!r}")
+    if num < 1:
+        raise InputError(f"--num: must be >= 1, got {num}")
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        raise InputError(f"--out: {out} is not empty; choose a new folder")
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [(task, i, seed, images) for i in range(num)]
+    attempts: list[dict] = []
+    missing = []
+    ctx = mp.get_context("spawn")
+    bar = tqdm(total=num, desc=f"demos {task}", unit="demo", disable=not progress)
+    with ctx.Pool(workers) if workers > 1 else _Serial() as pool:
+        for index, arrays, tries in pool.imap_unordered(_record_with_retries, jobs):
+            attempts += tries
+            if arrays is None:
+                missing.append(index)
+            else:
+                write_demo(out / f"demo_{index:04d}", arrays)
+            bar.update(1)
+    bar.close()
+    write_bytes_atomic(out / "dataset.yaml", yaml.safe_dump(DATASETS[task], sort_keys=False).encode())
+    ok = [a for a in attempts if a["success"]]
+    summary = {"task": task, "demos": len(ok), "failed_attempts": len(attempts) - len(ok), "missing": missing,
+               "success_rate": len(ok) / max(1, len(attempts)),
+               "strategies": {s: sum(a["strategy"] == s for a in ok) for s in {a["strategy"] for a in ok}},
+               "mean_steps": float(np.mean([a["steps"] for a in ok])) if ok else 0.0}
+    return summary
+
+
+class _Serial:
+    """A stand-in for a process pool when one worker is asked for."""
+
+    def __enter__(self) -> _Serial:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+    def imap_unordered(self, fn, jobs):  # noqa: ANN001, ANN201
+        return map(fn, jobs)

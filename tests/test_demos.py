@@ -1,0 +1,45 @@
+"""Scripted BTM demonstrations: the expert succeeds, `mpdiff demos` writes what `mpdiff info` and `train` read."""
+
+import numpy as np
+
+from mpdiff.cli import main
+from mpdiff.envs.btm import BimanualTissueManipulationEnv
+from mpdiff.envs.experts.btm import V_MAX, BTMExpert
+
+
+def test_expert_succeeds_within_human_velocity_limits() -> None:
+    env = BimanualTissueManipulationEnv()
+    for seed in range(5):  # the 50-episode rate is in benchmarks/experts.py
+        obs, _ = env.reset(seed=seed)
+        expert = BTMExpert(env, np.random.default_rng(seed))
+        states = [np.concatenate([obs["left_pd_state"], obs["right_pd_state"]])]
+        for _ in range(150):
+            obs, _, terminated, truncated, info = env.step(expert.act(obs))
+            states.append(np.concatenate([obs["left_pd_state"], obs["right_pd_state"]]))
+            if terminated or truncated:
+                break
+        assert info["is_success"], f"seed {seed}: {info['distances_mm']}"
+        speed = np.abs(np.diff(states, axis=0)) / 0.1
+        assert speed.max() <= V_MAX + 1e-9  # deg/s and mm/s
+
+
+def test_demos_command_writes_a_dataset_that_info_and_train_accept(tmp_path, capsys) -> None:
+    out = tmp_path / "btm"
+    assert main(["demos", "--task", "btm", "--num", "2", "--out", str(out), "--no-progress"]) == 0
+    assert "2 demonstrations" in capsys.readouterr().out
+    folders = sorted(p for p in out.iterdir() if p.is_dir())
+    assert len(folders) == 2 and (out / "dataset.yaml").exists()
+    action = np.load(folders[0] / "action.npz")["arr_0"]
+    state = np.load(folders[0] / "left_pd_state.npz")["arr_0"]
+    # the action commanded at step k is the commanded state observed at step k + 1
+    np.testing.assert_allclose(action[:-1, :2], state[1:])
+    velocities = np.load(folders[0] / "tissue_velocities.npz")["arr_0"]
+    assert velocities.ndim == 3 and velocities.shape[0] == len(action) and velocities.shape[2] == 3
+    assert main(["info", str(out)]) == 0
+    assert "2 demonstrations" in capsys.readouterr().out
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(out), "--policy", "mpd", "--preset", "tiny", "--steps", "3",
+                 "--out", str(run), "--no-progress", "--data.val_fraction=0"]) == 0
+    assert (run / "checkpoints" / "last" / "weights.safetensors").exists()
+    assert main(["demos", "--task", "btm", "--num", "1", "--out", str(out), "--no-progress"]) == 2  # not empty
+
