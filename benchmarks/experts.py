@@ -26,7 +26,7 @@ def main() -> None:
     for seed in range(args.episodes):
         obs, _ = env.reset(seed=seed)
         expert = BTMExpert(env, np.random.default_rng(seed))
-        for step in range(150):
+        for step in range(150):  # noqa: B007 (the count is used after the loop)
             obs, _, terminated, truncated, info = env.step(expert.act(obs))
             if terminated or truncated:
                 break
