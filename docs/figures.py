@@ -1,0 +1,54 @@
+"""Figures of the simulated tasks for the README: `python docs/figures.py` writes docs/btm.png.
+
+Left: the rendered start frame; middle: the end frame of a successful scripted demonstration; right: the
+commanded tool-tip paths of 12 scripted demonstrations over the sheet outline, coloured by strategy.
+"""
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from mpdiff.envs.record import record_episode  # noqa: E402
+
+COLOURS = {"together": "tab:purple", "left_first": "tab:green", "right_first": "tab:blue"}
+
+
+def main() -> None:
+    arrays, summary = record_episode("btm", seed=3, images=True)
+    fig, axes = plt.subplots(1, 3, figsize=(12, 4.2), dpi=110)
+    axes[0].imshow(arrays["rgb"][0])
+    axes[0].set_title("BTM start (seed 3)")
+    axes[1].imshow(arrays["rgb"][-1])
+    axes[1].set_title(f"end: markers on targets after {summary['steps']} steps")
+    for ax in axes[:2]:
+        ax.axis("off")
+    ax = axes[2]
+    ax.plot([-40, 40, 40, -40, -40], [-30, -30, 30, 30, -30], color="0.6", lw=1, label="sheet at rest")
+    seen = set()
+    for seed in range(12):
+        demo, info = record_episode("btm", seed=seed)
+        colour = COLOURS[info["strategy"]]
+        label = info["strategy"] if info["strategy"] not in seen else None
+        seen.add(info["strategy"])
+        for tip in (demo["left_tip"], demo["right_tip"]):
+            ax.plot(tip[:, 0], tip[:, 1], color=colour, lw=1, alpha=0.8, label=label)
+            label = None
+        targets = demo["target_positions"][0].reshape(2, 2)
+        ax.scatter(targets[:, 0], targets[:, 1], s=12, color=colour, marker="x")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    ax.set_title("tool-tip paths of 12 scripted demos (x: targets)")
+    ax.legend(fontsize=7, loc="lower center")
+    fig.tight_layout()
+    out = Path(__file__).with_name("btm.png")
+    fig.savefig(out)
+    print(out)
+
+
+if __name__ == "__main__":
+    main()
