@@ -1,5 +1,5 @@
 """Control steps per second of the simulated tasks, one process, state observations, with and without rendering
-(issue 4: BTM at least 60 steps/s).
+(issue 4: BTM at least 60 and RT at least 100 steps/s).
 
     python benchmarks/env_speed.py [--steps 200]
 
@@ -13,17 +13,24 @@ import numpy as np
 
 import mpdiff.envs  # noqa: F401  (sets the headless rendering backend before mujoco loads)
 from mpdiff.envs.btm import BimanualTissueManipulationEnv
+from mpdiff.envs.rt import RopeThreadingEnv
 from mpdiff.runtime import cpu_model
 
 
-def measure(render: bool, steps: int) -> float:
-    env = BimanualTissueManipulationEnv(render_mode="rgb_array" if render else None)
+def action(task: str, k: int) -> np.ndarray:
+    phase = 2 * np.pi * k / 100
+    if task == "btm":
+        return np.array([10 * np.sin(phase), -120 + 10 * np.cos(phase), -10 * np.sin(phase), -120 + 10 * np.cos(phase)])
+    return np.array([10 * np.sin(phase), 10 * np.cos(phase), 180.0, 50 + 10 * np.sin(phase)])
+
+
+def measure(task: str, render: bool, steps: int) -> float:
+    cls = BimanualTissueManipulationEnv if task == "btm" else RopeThreadingEnv
+    env = cls(render_mode="rgb_array" if render else None)
     env.reset(seed=0)
     start = time.perf_counter()
     for k in range(steps):
-        phase = 2 * np.pi * k / 100
-        env.step(np.array([10 * np.sin(phase), -120 + 10 * np.cos(phase), -10 * np.sin(phase),
-                           -120 + 10 * np.cos(phase)]))
+        env.step(action(task, k))
         if render:
             env.render()
     rate = steps / (time.perf_counter() - start)
@@ -36,9 +43,10 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=200)
     args = parser.parse_args()
     print(f"machine: {cpu_model()}")
-    for render in (False, True):
-        print(f"btm {'with' if render else 'without'} rendering (256x256): {measure(render, args.steps):.1f} "
-              "control steps/s")
+    for task in ("btm", "rt"):
+        for render in (False, True):
+            print(f"{task} {'with' if render else 'without'} rendering (256x256): "
+                  f"{measure(task, render, args.steps):.1f} control steps/s")
 
 
 if __name__ == "__main__":

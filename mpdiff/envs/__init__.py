@@ -1,7 +1,7 @@
 """Simulated tasks in MuJoCo, as gymnasium environments. Envs know nothing of policies.
 
 `import mpdiff.envs` registers them: gymnasium.make("mpdiff/BimanualTissueManipulation-v0"), or
-mpdiff.envs.make("btm").
+mpdiff.envs.make("btm"); likewise RopeThreading-v0 ("rt").
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ import gymnasium  # noqa: E402
 
 ENVS = {
     "btm": ("mpdiff/BimanualTissueManipulation-v0", "mpdiff.envs.btm:BimanualTissueManipulationEnv", 150),
+    "rt": ("mpdiff/RopeThreading-v0", "mpdiff.envs.rt:RopeThreadingEnv", 250),
 }
 
 for _short, (_id, _entry, _steps) in ENVS.items():
