@@ -13,20 +13,25 @@ import numpy as np
 
 from mpdiff.envs.btm import BimanualTissueManipulationEnv
 from mpdiff.envs.experts.btm import BTMExpert
+from mpdiff.envs.experts.rt import RTExpert
+from mpdiff.envs.rt import RopeThreadingEnv
+
+TASKS = {"btm": (BimanualTissueManipulationEnv, BTMExpert, 150), "rt": (RopeThreadingEnv, RTExpert, 250)}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", default="btm", choices=["btm"])
+    parser.add_argument("--task", default="btm", choices=sorted(TASKS))
     parser.add_argument("--episodes", type=int, default=50)
     args = parser.parse_args()
-    env = BimanualTissueManipulationEnv()
+    env_cls, expert_cls, max_steps = TASKS[args.task]
+    env = env_cls()
     successes, lengths, strategies = 0, [], Counter()
     start = time.perf_counter()
     for seed in range(args.episodes):
         obs, _ = env.reset(seed=seed)
-        expert = BTMExpert(env, np.random.default_rng(seed))
-        for step in range(150):  # noqa: B007 (the count is used after the loop)
+        expert = expert_cls(env, np.random.default_rng(seed))
+        for step in range(max_steps):  # noqa: B007 (the count is used after the loop)
             obs, _, terminated, truncated, info = env.step(expert.act(obs))
             if terminated or truncated:
                 break

@@ -97,7 +97,7 @@ def _build_parser() -> argparse.ArgumentParser:
                     " strategies) and write one folder per successful demonstration, one .npz per key, plus a"
                     " dataset.yaml that mpdiff train reads. Failed episodes are retried with a new seed.",
         epilog="example:\n  mpdiff demos --task btm --num 150 --out data/btm --workers 2")
-    demos.add_argument("--task", required=True, choices=("btm",), metavar="TASK", help="task: btm")
+    demos.add_argument("--task", required=True, choices=("btm", "rt"), metavar="TASK", help="task: btm or rt")
     demos.add_argument("--num", type=_positive_int, required=True, metavar="N", help="demonstrations to record")
     demos.add_argument("--out", required=True, metavar="DIR", help="new (or empty) folder for the demonstrations")
     demos.add_argument("--seed", type=int, default=0, metavar="S", help="demonstration i starts from reset seed S + i")

@@ -43,3 +43,13 @@ def test_demos_command_writes_a_dataset_that_info_and_train_accept(tmp_path, cap
     assert (run / "checkpoints" / "last" / "weights.safetensors").exists()
     assert main(["demos", "--task", "btm", "--num", "1", "--out", str(out), "--no-progress"]) == 2  # not empty
 
+
+
+def test_rt_demos_thread_the_rope_and_train(tmp_path, capsys) -> None:
+    out = tmp_path / "rt"
+    assert main(["demos", "--task", "rt", "--num", "2", "--out", str(out), "--no-progress"]) == 0
+    folders = sorted(p for p in out.iterdir() if p.is_dir())
+    points = np.load(folders[0] / "rope_tracking_points.npz")["arr_0"]
+    assert points.shape[1] == 48  # 16 rope points, tip first
+    assert main(["train", "--data", str(out), "--policy", "beso", "--preset", "tiny", "--steps", "2",
+                 "--out", str(tmp_path / "run"), "--no-progress", "--data.val_fraction=0"]) == 0

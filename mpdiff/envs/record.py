@@ -2,8 +2,8 @@
 with a `dataset.yaml` that `mpdiff train` reads: `mpdiff demos --task btm --num N --out DIR`.
 
 Row k of every key belongs to control step k: the observation before the action, the action commanded at
-step k (absolute, raw units; it leads the next observation's commanded state by one step), and the tissue's
-node velocities at that moment (for the tissue-acceleration metric).
+step k (absolute, raw units; it leads the next observation's commanded state by one step), and for BTM the
+tissue's node velocities at that moment (for the tissue-acceleration metric; RT's rope points are observed).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from tqdm import tqdm
 from mpdiff.errors import InputError
 from mpdiff.io import write_bytes_atomic
 
-TASKS = ("btm",)
+TASKS = ("btm", "rt")
 RETRY_SEED_OFFSET = 1_000_003  # attempt a of episode i uses seed + i + a * offset
 MAX_ATTEMPTS = 5
 
@@ -34,26 +34,43 @@ DATASETS = {
         "normalization": "minmax",
         "val_fraction": 0.1,
     },
+    "rt": {
+        "dt": 0.1,
+        "obs_keys": ["gripper_tpsd_state", "gripper_tpsd_velocity", "eyelet_center_pose",
+                     "rope_tracking_points_normalized"],
+        "action_key": "action",
+        "velocities": {"gripper_tpsd_velocity": "gripper_tpsd_state"},
+        "normalization": "minmax",
+        "val_fraction": 0.1,
+    },
 }
+MAX_STEPS = {"btm": 150, "rt": 250}
 
 
 def record_episode(task: str, seed: int, images: bool = False) -> tuple[dict[str, np.ndarray] | None, dict]:
     """One expert episode from reset seed `seed`: the arrays to store (None if it failed) and a summary."""
-    from mpdiff.envs.btm import BimanualTissueManipulationEnv
-    from mpdiff.envs.experts.btm import BTMExpert
-
-    if task != "btm":
+    if task not in TASKS:
         raise InputError(f"--task: demonstrations exist for {', '.join(TASKS)}, not {task!r}")
-    env = BimanualTissueManipulationEnv(render_mode="rgb_array" if images else None)
+    if task == "btm":
+        from mpdiff.envs.btm import BimanualTissueManipulationEnv as Env
+        from mpdiff.envs.experts.btm import BTMExpert as Expert
+    else:
+        from mpdiff.envs.experts.rt import RTExpert as Expert
+        from mpdiff.envs.rt import RopeThreadingEnv as Env
+    env = Env(render_mode="rgb_array" if images else None)
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
-    expert = BTMExpert(env, rng)
+    expert = Expert(env, rng)
     rows: dict[str, list] = {}
     info = {"is_success": False}
-    for step in range(150):
+    for step in range(MAX_STEPS[task]):
         action = expert.act(obs)
-        row = {**obs, "action": action, "left_pd_state_action": action[:2], "right_pd_state_action": action[2:],
-               "tissue_velocities": env.node_velocities(), "time": np.array(step * 0.1)}
+        row = {**obs, "action": action, "time": np.array(step * 0.1)}
+        if task == "btm":
+            row |= {"left_pd_state_action": action[:2], "right_pd_state_action": action[2:],
+                    "tissue_velocities": env.node_velocities()}
+        else:
+            row["gripper_tpsd_state_action"] = action
         if images:
             row["rgb"] = env.render()
         for key, value in row.items():

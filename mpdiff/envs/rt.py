@@ -80,10 +80,10 @@ XML = f"""
       <site name="ring_center" pos="{RING_OFFSET[0] / 1000} 0 {RING_OFFSET[2] / 1000}" size="0.0005"/>
     </body>
     <flexcomp name="rope" type="grid" dim="1" count="{ROPE_POINTS} 1 1" spacing="0.002 0.002 0.002"
-              pos="0.085 0 0.035" euler="0 0 180" radius="0.001" mass="0.0005" rgba=".2 .4 .9 1">
+              pos="0.085 0 0.035" euler="0 0 180" radius="0.001" mass="0.002" rgba=".2 .4 .9 1">
       <!-- turned by 180 deg: vertex 0 at the grasp (x = 100 mm), vertex 15 the free tip (x = 70 mm) -->
       <edge equality="true" solref="0.002 1"/>
-      <elasticity young="1e8" poisson="0.3" damping="0"/>
+      <elasticity young="1e7" poisson="0.3" damping="0"/>  <!-- 1e8 with 0.5 g blew up in ring contacts -->
       <contact condim="3" friction="0" solref="0.004 1" solimp="0.95 0.99 0.001" selfcollide="none"/>
     </flexcomp>
   </worldbody>
