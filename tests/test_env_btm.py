@@ -108,3 +108,11 @@ def test_render_gives_a_frame() -> None:
     frame = env.render()
     env.close()
     assert frame.shape == (256, 256, 3) and frame.dtype == np.uint8 and frame.std() > 10
+
+
+def test_a_diverging_simulation_truncates_with_a_flag() -> None:
+    env = BimanualTissueManipulationEnv()
+    obs, _ = env.reset(seed=0)
+    env.data.qvel[:] = 1e300  # blow the state up: the next step overflows
+    obs, _, terminated, truncated, info = env.step(np.array([0.0, -130.0, 0.0, -130.0]))
+    assert truncated is True and info["diverged"] and not info["is_success"] and terminated is False

@@ -73,3 +73,11 @@ def test_bad_actions_are_clipped_or_rejected(env: RopeThreadingEnv) -> None:
     np.testing.assert_array_equal(obs["gripper_tpsd_state"], before)  # the whole move was rejected
     with pytest.raises(ValueError, match=r"shape \(4,\)"):
         env.step(np.zeros(5))
+
+
+def test_a_diverging_simulation_truncates_with_a_flag() -> None:
+    env = RopeThreadingEnv()
+    obs, _ = env.reset(seed=0)
+    env.data.qvel[:] = 1e300  # blow the state up: the next step overflows
+    obs, _, terminated, truncated, info = env.step(obs["gripper_tpsd_state"])
+    assert truncated is True and info["diverged"] and not info["is_success"] and terminated is False

@@ -8,9 +8,17 @@ from __future__ import annotations
 
 import os
 
-# Offscreen rendering needs a headless OpenGL backend, chosen before mujoco is first imported; EGL works on
-# plain CPU machines (Mesa llvmpipe). A value set by the user wins.
-os.environ.setdefault("MUJOCO_GL", "egl")
+
+def _headless_backend() -> str:
+    """EGL where its library is present (Mesa's llvmpipe renders on plain CPU machines), else OSMesa."""
+    import ctypes.util
+
+    return "egl" if ctypes.util.find_library("EGL") else "osmesa"
+
+
+# Offscreen rendering needs a headless OpenGL backend, chosen before mujoco is first imported. A value set by the
+# user wins.
+os.environ.setdefault("MUJOCO_GL", _headless_backend())
 
 import gymnasium  # noqa: E402
 

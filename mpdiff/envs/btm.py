@@ -59,6 +59,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from mpdiff.envs.base import has_diverged, instability_count
 from mpdiff.envs.kinematics import apply_limits, tool_pose, tool_tip
 
 THETA_DEG = math.degrees(math.atan2(80.0, 60.0))  # the sheet diagonal, 53.13 deg
@@ -270,14 +271,12 @@ class BimanualTissueManipulationEnv(gym.Env):
             target = np.where(np.isfinite(target), np.clip(target, PD_LOW, PD_HIGH), previous[side])
             self.pd[side], flags[side] = apply_limits(previous[side], target, PD_LOW, PD_HIGH)
             self.pd_velocity[side] = (self.pd[side] - previous[side]) / CONTROL_DT
-        diverged = False
+        unstable_before = instability_count(self.data)
         for k in range(1, self.substeps + 1):
             w = k / self.substeps if self.interpolate else 1.0
             self._set_graspers({s: previous[s] + w * (self.pd[s] - previous[s]) for s in RCMS})
             mujoco.mj_step(self.model, self.data)
-        if not (np.all(np.isfinite(self.data.qpos)) and np.all(np.isfinite(self.data.qvel))) or \
-                np.abs(self.data.qvel).max(initial=0.0) > 50.0:
-            diverged = True
+        diverged = has_diverged(self.data, unstable_before) or bool(np.abs(self.data.qvel).max(initial=0.0) > 50.0)
         markers = self.marker_positions()
         distances = np.linalg.norm(markers[:, :2] - self.targets, axis=1)
         at_target = markers_at_targets(markers, self.targets)
@@ -287,7 +286,7 @@ class BimanualTissueManipulationEnv(gym.Env):
                  "markers_at_target": 0.004 * float(at_target.sum()), "success": 100.0 * success}
         self._distances = distances
         info = {"is_success": success, "diverged": diverged, "reward_terms": terms, "distances_mm": distances,
-                "limit_flags": flags}
+                "limit_flags": flags, "tissue_velocities": self.node_velocities()}  # (N, 3) mm/s, for the metrics
         return self._obs(), float(sum(terms.values())), success, diverged, info
 
     def render(self) -> np.ndarray | None:

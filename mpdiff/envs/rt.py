@@ -41,6 +41,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from mpdiff.envs.base import has_diverged, instability_count
 from mpdiff.envs.kinematics import apply_limits, tool_pose
 
 RCM = np.array([100.0, 0.0, 100.0, 0.0, 180.0, 0.0])  # shaft pointing straight down
@@ -225,13 +226,14 @@ class RopeThreadingEnv(gym.Env):
         target = np.where(np.isfinite(action), np.clip(action, PTSD_LOW, PTSD_HIGH), previous)
         self.ptsd, flags = apply_limits(previous, target, PTSD_LOW, PTSD_HIGH, RCM, WORKSPACE)
         self.ptsd_velocity = (self.ptsd - previous) / CONTROL_DT
+        unstable_before = instability_count(self.data)
         for k in range(1, self.substeps + 1):
             w = k / self.substeps if self.interpolate else 1.0
             self._set_grasper(previous + w * (self.ptsd - previous))
             mujoco.mj_step(self.model, self.data)
         # 30 mm at rest; violent moves (1 m/s) stretch it by half for a step, a blown-up simulation far more
         length = np.linalg.norm(np.diff(self.rope_points(), axis=0), axis=1).sum()
-        diverged = bool(not (np.isfinite(self.data.qpos).all() and np.isfinite(self.data.qvel).all()) or length > 90.0)
+        diverged = has_diverged(self.data, unstable_before) or bool(length > 90.0)
         centre, normal = self.ring()
         success = not diverged and rope_passed(self.rope_points(), centre, normal)
         tip_distance = float(np.linalg.norm(self.rope_points()[0] - centre))
