@@ -18,3 +18,24 @@ def has_diverged(data: mujoco.MjData, count_before: int) -> bool:
     """True when the state is not finite or MuJoCo had to reset it since `instability_count` gave count_before."""
     finite = bool(np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all())
     return not finite or instability_count(data) > count_before
+
+
+class Offscreen:
+    """A 256 x 256 offscreen renderer without shadows, created on the first frame (never in the constructor)."""
+
+    def __init__(self, model: mujoco.MjModel, camera: str, size: int = 256) -> None:
+        self.model, self.camera, self.size = model, camera, size
+        self._renderer: mujoco.Renderer | None = None
+
+    def render(self, data: mujoco.MjData) -> np.ndarray:
+        """(size, size, 3) uint8 frame of `camera`."""
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, self.size, self.size)
+            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+        self._renderer.update_scene(data, camera=self.camera)
+        return self._renderer.render()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

@@ -59,7 +59,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from mpdiff.envs.base import has_diverged, instability_count
+from mpdiff.envs.base import Offscreen, has_diverged, instability_count
 from mpdiff.envs.kinematics import apply_limits, tool_pose, tool_tip
 
 THETA_DEG = math.degrees(math.atan2(80.0, 60.0))  # the sheet diagonal, 53.13 deg
@@ -168,7 +168,7 @@ class BimanualTissueManipulationEnv(gym.Env):
         self._mocap = {s: self.model.body(f"grasper_{s}").mocapid[0] for s in RCMS}
         self._markers = [self.model.site(n).id for n in ("marker_left", "marker_right")]
         self._targets_site = [self.model.site(n).id for n in ("target_left", "target_right")]
-        self._renderer = None
+        self._offscreen = Offscreen(self.model, "top")
         box = lambda lo, hi, n: gym.spaces.Box(lo, hi, (n,), dtype=np.float64)  # noqa: E731
         self.action_space = gym.spaces.Box(np.tile(PD_LOW, 2), np.tile(PD_HIGH, 2), dtype=np.float64)
         self.observation_space = gym.spaces.Dict({
@@ -290,15 +290,7 @@ class BimanualTissueManipulationEnv(gym.Env):
         return self._obs(), float(sum(terms.values())), success, diverged, info
 
     def render(self) -> np.ndarray | None:
-        if self.render_mode != "rgb_array":
-            return None
-        if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, 256, 256)
-            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-        self._renderer.update_scene(self.data, camera="top")
-        return self._renderer.render()
+        return self._offscreen.render(self.data) if self.render_mode == "rgb_array" else None
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        self._offscreen.close()

@@ -41,7 +41,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from mpdiff.envs.base import has_diverged, instability_count
+from mpdiff.envs.base import Offscreen, has_diverged, instability_count
 from mpdiff.envs.kinematics import apply_limits, tool_pose
 
 RCM = np.array([100.0, 0.0, 100.0, 0.0, 180.0, 0.0])  # shaft pointing straight down
@@ -156,7 +156,7 @@ class RopeThreadingEnv(gym.Env):
         self.substeps = round(CONTROL_DT / TIMESTEP)
         self._mocap = self.model.body("grasper").mocapid[0]
         self._eye = self.model.body("eye").id
-        self._renderer = None
+        self._offscreen = Offscreen(self.model, "view")
         self._flex_first, self._flex_count = int(self.model.flex_vertadr[0]), int(self.model.flex_vertnum[0])
         box = lambda n: gym.spaces.Box(-np.inf, np.inf, (n,), dtype=np.float64)  # noqa: E731
         self.action_space = gym.spaces.Box(PTSD_LOW, PTSD_HIGH, dtype=np.float64)
@@ -241,15 +241,7 @@ class RopeThreadingEnv(gym.Env):
         return self._obs(), 100.0 * success - 0.01 * tip_distance, success, diverged, info
 
     def render(self) -> np.ndarray | None:
-        if self.render_mode != "rgb_array":
-            return None
-        if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, 256, 256)
-            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-        self._renderer.update_scene(self.data, camera="view")
-        return self._renderer.render()
+        return self._offscreen.render(self.data) if self.render_mode == "rgb_array" else None
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        self._offscreen.close()
