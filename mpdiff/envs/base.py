@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import mujoco
 import numpy as np
 
@@ -39,3 +41,20 @@ class Offscreen:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+
+def check_render_mode(render_mode: str | None) -> None:
+    """The tasks render offscreen only."""
+    if render_mode not in (None, "rgb_array"):
+        raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+
+
+def advance(model: mujoco.MjModel, data: mujoco.MjData, substeps: int, interpolate: bool,
+            set_targets: Callable[[float], None]) -> bool:
+    """One control period: `substeps` physics steps, calling set_targets(w) before each with w rising linearly to
+    1 (interpolate) or w = 1 throughout (the target jumps at the first substep). Returns whether it diverged."""
+    unstable_before = instability_count(data)
+    for k in range(1, substeps + 1):
+        set_targets(k / substeps if interpolate else 1.0)
+        mujoco.mj_step(model, data)
+    return has_diverged(data, unstable_before)

@@ -59,7 +59,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from mpdiff.envs.base import Offscreen, has_diverged, instability_count
+from mpdiff.envs.base import Offscreen, advance, check_render_mode
 from mpdiff.envs.kinematics import apply_limits, tool_pose, tool_tip
 
 THETA_DEG = math.degrees(math.atan2(80.0, 60.0))  # the sheet diagonal, 53.13 deg
@@ -159,8 +159,7 @@ class BimanualTissueManipulationEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, render_mode: str | None = None, interpolate: bool = True) -> None:
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        check_render_mode(render_mode)
         self.render_mode, self.interpolate = render_mode, interpolate
         self.model = build_model()
         self.data = mujoco.MjData(self.model)
@@ -271,12 +270,9 @@ class BimanualTissueManipulationEnv(gym.Env):
             target = np.where(np.isfinite(target), np.clip(target, PD_LOW, PD_HIGH), previous[side])
             self.pd[side], flags[side] = apply_limits(previous[side], target, PD_LOW, PD_HIGH)
             self.pd_velocity[side] = (self.pd[side] - previous[side]) / CONTROL_DT
-        unstable_before = instability_count(self.data)
-        for k in range(1, self.substeps + 1):
-            w = k / self.substeps if self.interpolate else 1.0
-            self._set_graspers({s: previous[s] + w * (self.pd[s] - previous[s]) for s in RCMS})
-            mujoco.mj_step(self.model, self.data)
-        diverged = has_diverged(self.data, unstable_before) or bool(np.abs(self.data.qvel).max(initial=0.0) > 50.0)
+        diverged = advance(self.model, self.data, self.substeps, self.interpolate, lambda w: self._set_graspers(
+            {s: previous[s] + w * (self.pd[s] - previous[s]) for s in RCMS}))
+        diverged = diverged or bool(np.abs(self.data.qvel).max(initial=0.0) > 50.0)
         markers = self.marker_positions()
         distances = np.linalg.norm(markers[:, :2] - self.targets, axis=1)
         at_target = markers_at_targets(markers, self.targets)

@@ -82,9 +82,7 @@ def record_episode(task: str, seed: int, images: bool = False) -> tuple[dict[str
     summary = {"seed": seed, "steps": step + 1, "success": bool(info["is_success"]), "strategy": expert.style.strategy}
     if not info["is_success"]:
         return None, summary
-    arrays = {k: np.stack(v) for k, v in rows.items()}
-    arrays["rgb"] = arrays["rgb"].astype(np.uint8) if images else None
-    return {k: v for k, v in arrays.items() if v is not None}, summary
+    return {k: np.stack(v) for k, v in rows.items()}, summary
 
 
 def _record_with_retries(args: tuple[str, int, int, bool]) -> tuple[int, dict | None, list[dict]]:

@@ -41,7 +41,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from mpdiff.envs.base import Offscreen, has_diverged, instability_count
+from mpdiff.envs.base import Offscreen, advance, check_render_mode
 from mpdiff.envs.kinematics import apply_limits, tool_pose
 
 RCM = np.array([100.0, 0.0, 100.0, 0.0, 180.0, 0.0])  # shaft pointing straight down
@@ -52,7 +52,7 @@ WORKSPACE = np.array([[-20.0, -20.0, 0.0], [230.0, 180.0, 100.0]])
 EYE_BASE = np.array([60.0, 10.0, 0.0, 90.0])  # x, y, z (mm), yaw (deg)
 EYE_NOISE = np.array([20.0, 20.0, 0.0, 35.0])
 RING_OFFSET = np.array([1.55, 0.0, 18.7])  # ring centre relative to the base, eye frame, mm
-RING_RADIUS_MM, RING_TUBE_MM, PASS_RADIUS_MM = 3.85, 1.0, 4.0  # aperture about 5.7 mm; rope diameter 2 mm
+RING_RADIUS_MM, RING_TUBE_MM, PASS_RADIUS_MM = 3.85, 1.0, 4.0  # free aperture 7.7 mm (reference 5.7); rope 2 mm
 ROPE_POINTS, ROPE_SPACING_MM = 16, 2.0
 MIN_POINTS_THROUGH = 4  # (smallest index + 1) / 100 >= 0.05 with the reference's 100 points: 0 .. 3 through
 POINT_BOUNDS = np.array([[30.06, -29.05, 3.84], [113.36, 49.27, 55.05]])  # reference §3.3, mm
@@ -148,8 +148,7 @@ class RopeThreadingEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, render_mode: str | None = None, interpolate: bool = True) -> None:
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        check_render_mode(render_mode)
         self.render_mode, self.interpolate = render_mode, interpolate
         self.model = build_model()
         self.data = mujoco.MjData(self.model)
@@ -226,14 +225,11 @@ class RopeThreadingEnv(gym.Env):
         target = np.where(np.isfinite(action), np.clip(action, PTSD_LOW, PTSD_HIGH), previous)
         self.ptsd, flags = apply_limits(previous, target, PTSD_LOW, PTSD_HIGH, RCM, WORKSPACE)
         self.ptsd_velocity = (self.ptsd - previous) / CONTROL_DT
-        unstable_before = instability_count(self.data)
-        for k in range(1, self.substeps + 1):
-            w = k / self.substeps if self.interpolate else 1.0
-            self._set_grasper(previous + w * (self.ptsd - previous))
-            mujoco.mj_step(self.model, self.data)
+        diverged = advance(self.model, self.data, self.substeps, self.interpolate,
+                           lambda w: self._set_grasper(previous + w * (self.ptsd - previous)))
         # 30 mm at rest; violent moves (1 m/s) stretch it by half for a step, a blown-up simulation far more
         length = np.linalg.norm(np.diff(self.rope_points(), axis=0), axis=1).sum()
-        diverged = has_diverged(self.data, unstable_before) or bool(length > 90.0)
+        diverged = diverged or bool(length > 90.0)
         centre, normal = self.ring()
         success = not diverged and rope_passed(self.rope_points(), centre, normal)
         tip_distance = float(np.linalg.norm(self.rope_points()[0] - centre))
