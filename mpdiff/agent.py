@@ -23,6 +23,7 @@ class Agent:
 
     def __init__(self, policy: Policy, normalizer: Normalizer, spec: DatasetSpec, run_dir: Path | None = None):
         self.policy, self.normalizer, self.spec, self.run_dir = policy.eval(), normalizer, spec, run_dir
+        self.step: int | None = None  # the training step of the loaded checkpoint
 
     @property
     def t_obs(self) -> int:
@@ -62,15 +63,27 @@ class Agent:
         Returns:
             (t_pred, D) actions for the steps t .. t + t_pred - 1, or (K', D) at dt_out spacing.
         """
-        rows = self._check_history(history)
-        arrays = {k: np.asarray(history[k], dtype=np.float64)[:rows] for k in self.spec.stored_keys}
-        obs, action, action_vel = features(arrays, self.spec, self.normalizer)
-        to = lambda x: torch.as_tensor(x[None], dtype=torch.float32, device=self.device)  # noqa: E731
-        chunk = self.policy.predict(to(obs[-self.t_obs:]), to(action[-2]), to(action_vel[-2]), dt_out=dt_out,
-                                    generator=generator)[0]
-        shape = np.asarray(history[self.spec.action_key]).shape[1:]
+        return self.act_batch([history], dt_out=dt_out, generator=generator)[0]
+
+    def act_batch(self, histories: list[dict[str, np.ndarray]], *, dt_out: float | None = None,
+                  generator: torch.Generator | None = None) -> np.ndarray:
+        """`act` for several histories (e.g. one per environment) in one batched policy call: (B, t_pred, D),
+        or (B, K', D) at dt_out spacing, raw units."""
+        if not histories:
+            raise ValueError("histories must hold at least one history")
+        obs, pos, vel = [], [], []
+        for history in histories:
+            rows = self._check_history(history)
+            arrays = {k: np.asarray(history[k], dtype=np.float64)[:rows] for k in self.spec.stored_keys}
+            o, action, action_vel = features(arrays, self.spec, self.normalizer)
+            obs.append(o[-self.t_obs:])
+            pos.append(action[-2])
+            vel.append(action_vel[-2])
+        to = lambda x: torch.as_tensor(np.stack(x), dtype=torch.float32, device=self.device)  # noqa: E731
+        chunk = self.policy.predict(to(obs), to(pos), to(vel), dt_out=dt_out, generator=generator)
+        shape = np.asarray(histories[0][self.spec.action_key]).shape[1:]
         raw = self.normalizer.denormalize(self.spec.action_key, chunk.cpu().double().numpy())
-        return raw.reshape(len(raw), *shape)
+        return raw.reshape(*raw.shape[:2], *shape)
 
 
 def load(run_dir: str | Path, checkpoint: str = "best", device: str | torch.device = "cpu") -> Agent:
@@ -102,4 +115,6 @@ def load(run_dir: str | Path, checkpoint: str = "best", device: str | torch.devi
         raise InputError(f"{run_dir / 'checkpoints' / checkpoint}: weights do not fit the config: "
                          f"{str(e).splitlines()[0]}") from e
     spec = from_dict(DatasetSpec, config["dataset"])
-    return Agent(policy.to(device), normalizer, spec, run_dir)
+    agent = Agent(policy.to(device), normalizer, spec, run_dir)
+    agent.step = ckpt["state"].get("step")
+    return agent

@@ -25,7 +25,9 @@ class _Formatter(argparse.RawDescriptionHelpFormatter):
 
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
-        if action.default not in (None, False, argparse.SUPPRESS) and "default" not in text and action.option_strings:
+        default = action.default
+        if default is not None and default is not False and default is not argparse.SUPPRESS and "default" not in text \
+                and action.option_strings:
             text += " (default: %(default)s)"
         return text
 
@@ -114,6 +116,79 @@ def _build_parser() -> argparse.ArgumentParser:
     info.add_argument("--task", default=None, metavar="TASK", help="dataset description preset, if no dataset.yaml")
     info.add_argument("--t-obs", type=_positive_int, default=3, metavar="N", help="observation steps per window")
     info.add_argument("--t-pred", type=_positive_int, default=12, metavar="N", help="predicted steps per window")
+    ev = sub.add_parser(
+        "eval", formatter_class=_Formatter, help="evaluate a trained run in closed loop in a simulated task",
+        description="Roll the run's policy out in parallel environment processes: predict a chunk from the last"
+                    " t_obs observations and the commanded state, execute t_act actions, re-plan. Episode i resets"
+                    " with seed 1000 + i; a crashed or hanging worker is restarted and its episode counted as a"
+                    " failure. Writes OUT (the result JSON: success rate with a 95 % Wilson interval, every metric"
+                    " of design.md section 4, each also relative to the run's training demonstrations, latency,"
+                    " machine, git commit), OUT.episodes.jsonl, OUT.paths.npz and, with --video, mp4 files.",
+        epilog="examples:\n  mpdiff eval runs/btm-mpd --task btm --episodes 100 --workers 2\n"
+               "  mpdiff eval runs/btm-mpd --task btm --control-hz 50 --video 3")
+    ev.add_argument("run", metavar="RUN_DIR", help="training run directory")
+    ev.add_argument("--task", required=True, choices=("btm", "rt", "oa"), metavar="TASK", help="btm, rt or oa")
+    ev.add_argument("--episodes", type=_positive_int, default=50, metavar="N", help="episodes (reset seeds 1000 + i)")
+    ev.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the policy's sampling noise")
+    ev.add_argument("--workers", type=_positive_int, default=2, metavar="K",
+                    help="environment processes; results are reproducible for the same seed and K")
+    ev.add_argument("--t-act", type=_positive_int, default=None, metavar="N",
+                    help="actions executed per chunk before re-planning (default: the policy's)")
+    ev.add_argument("--control-hz", type=float, default=None, metavar="HZ",
+                    help="execute each chunk as setpoints at HZ (a multiple of the control rate, e.g. 50 or 250 on"
+                         " the 10 Hz tasks): MPD re-decodes its ProDMP, the others interpolate linearly; adds hr_*"
+                         " metrics measured on that stream")
+    ev.add_argument("--video", type=int, nargs="?", const=2, default=0, metavar="N",
+                    help="render and keep mp4 videos of the first N successes and N failures (N = 2 if omitted)")
+    ev.add_argument("--checkpoint", default="best", choices=("best", "last"), metavar="NAME", help="best or last")
+    ev.add_argument("--timeout", type=float, default=120.0, metavar="S",
+                    help="seconds a worker may take for one chunk before it is restarted")
+    ev.add_argument("--out", default=None, metavar="FILE.json", help="result file (default: RUN_DIR/eval/TASK.json)")
+    ev.add_argument("--device", default="cpu", metavar="DEV", help="auto, cpu or cuda (for the policy)")
+    ev.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    ed = sub.add_parser(
+        "eval-demos", formatter_class=_Formatter, help="measure a folder of demonstrations with the eval metrics",
+        description="The motion metrics of every demonstration in DIR, computed by the same code as for rollouts,"
+                    " and their ratio to those of --relative-to (default: DIR itself).",
+        epilog="example:\n  mpdiff eval-demos data/btm --task btm --relative-to data/btm-experts")
+    ed.add_argument("data", metavar="DIR", help="folder of demonstration folders")
+    ed.add_argument("--task", required=True, choices=("btm", "rt", "oa"), metavar="TASK", help="btm, rt or oa")
+    ed.add_argument("--relative-to", default=None, metavar="DIR", help="reference demonstrations (default: DIR)")
+    ed.add_argument("--t-act", type=_positive_int, default=None, metavar="N",
+                    help="also measure the velocity jump every N steps (to compare with rollouts' chunk joins)")
+    ed.add_argument("--control-hz", type=float, default=None, metavar="HZ",
+                    help="also measure the linearly interpolated stream at HZ (hr_* metrics)")
+    ed.add_argument("--out", default=None, metavar="FILE.json", help="also write the result as JSON")
+
+    rep = sub.add_parser(
+        "report", formatter_class=_Formatter, help="HTML report with figures of a run or a folder of runs",
+        description="Write DIR/report/index.html and its PNGs: the results table, motion metrics relative to the"
+                    " demonstrations (log scale), tool-tip paths of rollouts over the demonstrations, success over"
+                    " the marker-target distance threshold (BTM), modes (OA), loss curves and rollout videos. DIR is"
+                    " a run directory (with eval results from mpdiff eval) or a folder of run directories.",
+        epilog="example:\n  mpdiff report runs/btm-mpd")
+    rep.add_argument("dir", metavar="RUN_OR_SWEEP_DIR", help="a run directory or a folder of them")
+    rep.add_argument("--out", default=None, metavar="DIR", help="report folder (default: DIR/report)")
+
+    qs = sub.add_parser(
+        "quickstart", formatter_class=_Formatter, help="the main job: demos, training, evaluation and a report",
+        description="On a fresh machine, CPU only: record scripted Bimanual Tissue Manipulation demonstrations,"
+                    " train MPD with the cpu profile, evaluate it in closed loop (also at a 50 Hz setpoint rate),"
+                    " write the HTML report and print a summary. Steps already done in OUT are reused, so an"
+                    " interrupted quickstart continues where it stopped.",
+        epilog="example:\n  mpdiff quickstart --out quickstart")
+    qs.add_argument("--out", default="quickstart", metavar="DIR", help="folder for data, run and report")
+    qs.add_argument("--task", default="btm", choices=("btm", "rt"), metavar="TASK", help="btm or rt")
+    qs.add_argument("--policy", default="mpd", choices=POLICY_NAMES, metavar="NAME", help="policy to train")
+    qs.add_argument("--demos", type=_positive_int, default=100, metavar="N", help="demonstrations to record")
+    qs.add_argument("--steps", type=_positive_int, default=None, metavar="N",
+                    help="training steps (default: the cpu profile's)")
+    qs.add_argument("--preset", default="cpu", choices=PRESET_NAMES, metavar="PRESET", help="model profile")
+    qs.add_argument("--episodes", type=_positive_int, default=50, metavar="N", help="evaluation episodes")
+    qs.add_argument("--workers", type=_positive_int, default=2, metavar="K", help="parallel processes")
+    qs.add_argument("--seed", type=int, default=0, metavar="S", help="seed of demonstrations, training, evaluation")
+    qs.add_argument("--device", default="auto", metavar="DEV", help="auto (cuda when present), cpu or cuda")
     return parser
 
 
@@ -223,7 +298,60 @@ def _cmd_latency(args: argparse.Namespace, extra: list[str]) -> int:
     return 0
 
 
-COMMANDS = {"latency": _cmd_latency, "train": _cmd_train, "info": _cmd_info, "demos": _cmd_demos}
+def _cmd_eval(args: argparse.Namespace, extra: list[str]) -> int:
+    from mpdiff.eval.evaluate import evaluate, format_result
+    from mpdiff.eval.rollout import RolloutConfig
+    from mpdiff.runtime import resolve_device
+
+    if extra:
+        raise InputError(f"unrecognized arguments: {' '.join(extra)}")
+    cfg = RolloutConfig(task=args.task, episodes=args.episodes, seed=args.seed, workers=args.workers,
+                        t_act=args.t_act, control_hz=args.control_hz, videos=args.video, timeout_s=args.timeout)
+    result = evaluate(args.run, cfg, args.out, checkpoint=args.checkpoint, device=resolve_device(args.device),
+                      progress=not args.no_progress)
+    print(format_result(result))
+    print(f"result -> {args.out or Path(args.run) / 'eval' / f'{args.task}.json'}")
+    return 0
+
+
+def _cmd_eval_demos(args: argparse.Namespace, extra: list[str]) -> int:
+    from mpdiff.eval.evaluate import evaluate_demos
+    from mpdiff.io import write_json_atomic
+
+    if extra:
+        raise InputError(f"unrecognized arguments: {' '.join(extra)}")
+    result = evaluate_demos(args.data, args.task, args.relative_to, t_act=args.t_act, control_hz=args.control_hz)
+    print(f"{result['demos']} demonstrations in {args.data}, relative to {result['reference']}:")
+    print(f"  {'metric':<28} {'value':>10} {'ratio':>7}")
+    for k, v in result["metrics"].items():
+        ratio = result["relative_to_reference"].get(k)
+        print(f"  {k:<28} {v:>10.4g} " + (f"{ratio:>7.4g}" if ratio is not None else f"{'-':>7}"))
+    if args.out:
+        write_json_atomic(args.out, result)
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace, extra: list[str]) -> int:
+    from mpdiff.eval.report import write_report
+
+    if extra:
+        raise InputError(f"unrecognized arguments: {' '.join(extra)}")
+    print(f"report -> {write_report(Path(args.dir), Path(args.out) if args.out else None)}")
+    return 0
+
+
+def _cmd_quickstart(args: argparse.Namespace, extra: list[str]) -> int:
+    from mpdiff.quickstart import quickstart
+
+    if extra:
+        raise InputError(f"unrecognized arguments: {' '.join(extra)}")
+    return quickstart(Path(args.out), task=args.task, policy=args.policy, demos=args.demos, steps=args.steps,
+                      preset=args.preset, episodes=args.episodes, workers=args.workers, seed=args.seed,
+                      device=args.device)
+
+
+COMMANDS = {"latency": _cmd_latency, "train": _cmd_train, "info": _cmd_info, "demos": _cmd_demos,
+            "eval": _cmd_eval, "eval-demos": _cmd_eval_demos, "report": _cmd_report, "quickstart": _cmd_quickstart}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import gymnasium
 import mujoco
 import numpy as np
 
@@ -58,3 +59,27 @@ def advance(model: mujoco.MjModel, data: mujoco.MjData, substeps: int, interpola
         set_targets(k / substeps if interpolate else 1.0)
         mujoco.mj_step(model, data)
     return has_diverged(data, unstable_before)
+
+
+def check_path(setpoints: np.ndarray, space: gymnasium.spaces.Box) -> np.ndarray:
+    """Validated setpoints for the next control period: (M, D) finite raw actions, clipped to the action box.
+    Raises ValueError for a wrong shape or a non-finite value."""
+    path = np.asarray(setpoints, dtype=np.float64)
+    if path.ndim != 2 or path.shape[1:] != space.shape or len(path) < 1:
+        raise ValueError(f"setpoints must have shape (M, {space.shape[0]}), got {path.shape}")
+    if not np.isfinite(path).all():
+        raise ValueError("setpoints must be finite")
+    return np.clip(path, space.low, space.high)
+
+
+def point_on_path(start: np.ndarray, end: np.ndarray, path: np.ndarray | None, w: float) -> np.ndarray:
+    """The commanded state at the fraction w in (0, 1] of a control period.
+
+    Without a path it moves linearly from start to end. With a path (M, D) of setpoints (a high-rate stream, as a
+    real controller would receive; setpoint j due at w = (j + 1) / M) it is piecewise linear through start, the
+    setpoints and end, which replaces the last setpoint (so the control step's limits still hold at w = 1)."""
+    if path is None:
+        return start + w * (end - start)
+    nodes = np.vstack([start, path[:-1], end])
+    s = np.linspace(0.0, 1.0, len(nodes))
+    return np.array([np.interp(w, s, nodes[:, d]) for d in range(nodes.shape[1])])

@@ -59,7 +59,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from mpdiff.envs.base import Offscreen, advance, check_render_mode
+from mpdiff.envs.base import Offscreen, advance, check_path, check_render_mode, point_on_path
 from mpdiff.envs.kinematics import apply_limits, tool_pose, tool_tip
 
 THETA_DEG = math.degrees(math.atan2(80.0, 60.0))  # the sheet diagonal, 53.13 deg
@@ -168,6 +168,9 @@ class BimanualTissueManipulationEnv(gym.Env):
         self._markers = [self.model.site(n).id for n in ("marker_left", "marker_right")]
         self._targets_site = [self.model.site(n).id for n in ("target_left", "target_right")]
         self._offscreen = Offscreen(self.model, "top")
+        self._path: np.ndarray | None = None
+        free = [self.model.body(f"tissue_{i}").id for i in range(NX * NY) if i % NY != 0]
+        self._vertex_dofs = np.concatenate([self.model.body_dofadr[b] + np.arange(2) for b in free])
         box = lambda lo, hi, n: gym.spaces.Box(lo, hi, (n,), dtype=np.float64)  # noqa: E731
         self.action_space = gym.spaces.Box(np.tile(PD_LOW, 2), np.tile(PD_HIGH, 2), dtype=np.float64)
         self.observation_space = gym.spaces.Dict({
@@ -197,12 +200,12 @@ class BimanualTissueManipulationEnv(gym.Env):
         return np.stack([self.data.site_xpos[i] for i in self._markers]) * 1000.0
 
     def node_velocities(self) -> np.ndarray:
-        """(N, 3) velocities of the sheet's free vertices, mm/s (the tissue-acceleration metric's input)."""
-        vel = np.zeros((self.model.nbody, 6))
-        for b in range(self.model.nbody):
-            mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_BODY, b, vel[b], 0)
-        bodies = [self.model.body(f"tissue_{i}").id for i in range(NX * NY) if i % NY != 0]
-        return vel[bodies, 3:] * 1000.0
+        """(N, 3) velocities of the sheet's free vertices, mm/s (the tissue-acceleration metric's input).
+
+        Read from qvel: each free vertex has one x and one y slide joint in the world frame. (mj_objectVelocity
+        would read cvel, which mj_step leaves at the start of its last substep.)"""
+        v = self.data.qvel[self._vertex_dofs].reshape(-1, 2) * 1000.0
+        return np.concatenate([v, np.zeros((len(v), 1))], axis=1)
 
     def _obs(self) -> dict[str, np.ndarray]:
         markers = self.marker_positions()
@@ -238,6 +241,7 @@ class BimanualTissueManipulationEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         super().reset(seed=seed)
         mujoco.mj_resetData(self.model, self.data)
+        self._path = None
         if options and "target_positions" in options:
             targets = np.asarray(options["target_positions"], np.float64)
             if targets.shape != (2, 2) or not np.all(np.isfinite(targets)):
@@ -270,8 +274,11 @@ class BimanualTissueManipulationEnv(gym.Env):
             target = np.where(np.isfinite(target), np.clip(target, PD_LOW, PD_HIGH), previous[side])
             self.pd[side], flags[side] = apply_limits(previous[side], target, PD_LOW, PD_HIGH)
             self.pd_velocity[side] = (self.pd[side] - previous[side]) / CONTROL_DT
+        path, self._path = self._path, None
+        start, end = np.concatenate([previous["left"], previous["right"]]), np.concatenate([self.pd["left"],
+                                                                                            self.pd["right"]])
         diverged = advance(self.model, self.data, self.substeps, self.interpolate, lambda w: self._set_graspers(
-            {s: previous[s] + w * (self.pd[s] - previous[s]) for s in RCMS}))
+            dict(zip(RCMS, np.split(point_on_path(start, end, path, w), 2), strict=True))))
         diverged = diverged or bool(np.abs(self.data.qvel).max(initial=0.0) > 50.0)
         markers = self.marker_positions()
         distances = np.linalg.norm(markers[:, :2] - self.targets, axis=1)
@@ -284,6 +291,11 @@ class BimanualTissueManipulationEnv(gym.Env):
         info = {"is_success": success, "diverged": diverged, "reward_terms": terms, "distances_mm": distances,
                 "limit_flags": flags, "tissue_velocities": self.node_velocities()}  # (N, 3) mm/s, for the metrics
         return self._obs(), float(sum(terms.values())), success, diverged, info
+
+    def set_path(self, setpoints: np.ndarray) -> None:
+        """Make the next `step` follow a high-rate stream: setpoints (M, 4) raw actions equally spaced over the
+        control period, the last one due at its end (it should equal the step's action, which wins)."""
+        self._path = check_path(setpoints, self.action_space)
 
     def render(self) -> np.ndarray | None:
         return self._offscreen.render(self.data) if self.render_mode == "rgb_array" else None

@@ -41,7 +41,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from mpdiff.envs.base import Offscreen, advance, check_render_mode
+from mpdiff.envs.base import Offscreen, advance, check_path, check_render_mode, point_on_path
 from mpdiff.envs.kinematics import apply_limits, tool_pose
 
 RCM = np.array([100.0, 0.0, 100.0, 0.0, 180.0, 0.0])  # shaft pointing straight down
@@ -156,6 +156,7 @@ class RopeThreadingEnv(gym.Env):
         self._mocap = self.model.body("grasper").mocapid[0]
         self._eye = self.model.body("eye").id
         self._offscreen = Offscreen(self.model, "view")
+        self._path: np.ndarray | None = None
         self._flex_first, self._flex_count = int(self.model.flex_vertadr[0]), int(self.model.flex_vertnum[0])
         box = lambda n: gym.spaces.Box(-np.inf, np.inf, (n,), dtype=np.float64)  # noqa: E731
         self.action_space = gym.spaces.Box(PTSD_LOW, PTSD_HIGH, dtype=np.float64)
@@ -195,6 +196,7 @@ class RopeThreadingEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         super().reset(seed=seed)
         mujoco.mj_resetData(self.model, self.data)
+        self._path = None
         eye = (np.asarray(options["eye_xyzphi"], np.float64) if options and "eye_xyzphi" in options
                else EYE_BASE + self.np_random.uniform(-1, 1, 4) * EYE_NOISE)
         self.eye_pose = eye
@@ -225,8 +227,9 @@ class RopeThreadingEnv(gym.Env):
         target = np.where(np.isfinite(action), np.clip(action, PTSD_LOW, PTSD_HIGH), previous)
         self.ptsd, flags = apply_limits(previous, target, PTSD_LOW, PTSD_HIGH, RCM, WORKSPACE)
         self.ptsd_velocity = (self.ptsd - previous) / CONTROL_DT
+        path, self._path = self._path, None
         diverged = advance(self.model, self.data, self.substeps, self.interpolate,
-                           lambda w: self._set_grasper(previous + w * (self.ptsd - previous)))
+                           lambda w: self._set_grasper(point_on_path(previous, self.ptsd, path, w)))
         # 30 mm at rest; violent moves (1 m/s) stretch it by half for a step, a blown-up simulation far more
         length = np.linalg.norm(np.diff(self.rope_points(), axis=0), axis=1).sum()
         diverged = diverged or bool(length > 90.0)
@@ -235,6 +238,11 @@ class RopeThreadingEnv(gym.Env):
         tip_distance = float(np.linalg.norm(self.rope_points()[0] - centre))
         info = {"is_success": success, "diverged": diverged, "limit_flags": flags, "tip_distance_mm": tip_distance}
         return self._obs(), 100.0 * success - 0.01 * tip_distance, success, diverged, info
+
+    def set_path(self, setpoints: np.ndarray) -> None:
+        """Make the next `step` follow a high-rate stream: setpoints (M, 4) raw actions equally spaced over the
+        control period, the last one due at its end (it should equal the step's action, which wins)."""
+        self._path = check_path(setpoints, self.action_space)
 
     def render(self) -> np.ndarray | None:
         return self._offscreen.render(self.data) if self.render_mode == "rgb_array" else None

@@ -1,0 +1,271 @@
+"""`mpdiff eval`: rollouts of a trained run, their metrics, the same metrics on the run's training
+demonstrations, latency, and the result files (design.md §5):
+
+    OUT.json            the result: task, policy, preset, demos, training steps, seed, git commit, machine,
+                        success rate with its Wilson interval, every metric, relative metrics, latency
+    OUT.episodes.jsonl  one line per episode (seed, success, failure reason, steps, metrics)
+    OUT.paths.npz       tool-tip paths of every episode (ep_0000, ...) and demonstration (demo_0000, ...), mm
+    OUT.videos/         mp4 videos of the first successes and failures (with --video)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mpdiff.agent import Agent, load
+from mpdiff.data.demos import load_demos
+from mpdiff.data.windows import split_demos
+from mpdiff.errors import InputError
+from mpdiff.eval.latency import time_calls
+from mpdiff.eval.measure import episode_metrics, linear_stream, relative_to, stream_metrics, summarise
+from mpdiff.eval.metrics import MODES_OA, mode_entropy, success_interval
+from mpdiff.eval.rollout import Episode, RolloutConfig, rollout
+from mpdiff.eval.tasks import TaskView, task_view
+from mpdiff.io import write_bytes_atomic, write_json_atomic
+from mpdiff.runtime import machine_info
+
+
+def git_commit() -> tuple[str | None, bool | None]:
+    """The commit of the mpdiff source tree and whether it has uncommitted changes (None outside git)."""
+    root = Path(__file__).resolve().parents[2]
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+        return head, bool(dirty)
+    except (OSError, subprocess.SubprocessError):
+        return None, None
+
+
+def task_results(infos: list[dict]) -> dict:
+    """Task-specific numbers of one episode from its per-step infos (whatever the env reports)."""
+    out: dict = {}
+    if infos and "distances_mm" in infos[0]:  # BTM: the worse marker's distance to its target
+        worst = [float(np.max(i["distances_mm"])) for i in infos]
+        out |= {"final_distance_mm": worst[-1], "closest_distance_mm": min(worst)}
+    if infos and "tip_distance_mm" in infos[0]:  # RT: rope tip to the eyelet
+        tips = [float(i["tip_distance_mm"]) for i in infos]
+        out |= {"final_tip_distance_mm": tips[-1], "closest_tip_distance_mm": min(tips)}
+    if infos and "mode" in infos[-1]:  # OA: the pass mode, -1 when the rows were not all passed
+        out |= {"mode": int(infos[-1]["mode"]), "contact": bool(infos[-1].get("contact", False))}
+    return out
+
+
+def demo_metrics(agent: Agent, view: TaskView, t_act: int, per_step: int | None) -> tuple[dict, dict]:
+    """Metrics of the run's training demonstrations (the same split as training) and their tool-tip paths."""
+    run = json.loads((agent.run_dir / "config.json").read_text())
+    data, num, seed = Path(run["data"]), run.get("num_demos"), run["train"]["seed"]
+    keys = sorted(set(view.needs) | set(agent.spec.stored_keys))
+    try:
+        demos = load_demos(data, keys, (), num)
+    except InputError as e:
+        return {"data": str(data), "error": str(e)}, {}
+    train, _ = split_demos(demos, agent.spec.val_fraction, seed)
+    records, paths = [], {}
+    for i, demo in enumerate(train):
+        record = episode_metrics(demo.arrays, view, t_act)
+        if per_step is not None:
+            record |= stream_metrics(linear_stream(view.state(demo.arrays), per_step), view, per_step / view.dt,
+                                     t_act * per_step)
+        records.append(record)
+        paths[f"demo_{i:04d}"] = view.tips(demo.arrays)
+        if "mode" in demo.arrays:
+            paths[f"demomode_{i:04d}"] = np.asarray(demo.arrays["mode"])[-1]
+    return {"data": str(data), "used": len(train), "metrics": summarise(records)}, paths
+
+
+def write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:
+    """H.264 mp4 of (H, W, 3) uint8 frames, written under a temporary name and renamed."""
+    import av
+
+    tmp = path.with_name(f".{path.name}.tmp")
+    with av.open(str(tmp), "w", format="mp4") as container:
+        stream = container.add_stream("libx264", rate=fps)
+        stream.height, stream.width = frames[0].shape[:2]
+        stream.pix_fmt = "yuv420p"
+        for frame in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    tmp.replace(path)
+
+
+def _latency(agent: Agent, history: dict[str, np.ndarray], dt_out: float | None, calls: int) -> dict:
+    g = torch.Generator(device=agent.device).manual_seed(0)
+    return time_calls(lambda: agent.act(history, dt_out=dt_out, generator=g), calls=calls, warmup=20,
+                      device=agent.device)
+
+
+def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = None, *, checkpoint: str = "best",
+             device: str | torch.device = "cpu", progress: bool = True, latency_calls: int = 200,
+             make_env: Callable | None = None, on_chunk: Callable | None = None) -> dict:
+    """Evaluate a run and write the result files (module docstring); returns the result dict.
+    `out` defaults to RUN/eval/TASK.json."""
+    run_dir = Path(run_dir)
+    agent = load(run_dir, checkpoint, device)
+    view = task_view(cfg.task)
+    out = Path(out) if out is not None else run_dir / "eval" / f"{cfg.task}.json"
+    if out.suffix != ".json":
+        raise InputError(f"--out: expected a .json path, got {out}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stem = out.with_suffix("")
+    t_act = cfg.t_act or agent.policy.config.t_act
+    per_step = None if cfg.control_hz is None else round(cfg.control_hz * view.dt)
+    video_dir = Path(f"{stem}.videos")
+    kept = {"success": 0, "failure": 0}
+    fps = round(1 / view.dt)
+
+    def on_episode(ep: Episode) -> None:
+        kind = "success" if ep.success else "failure"
+        if ep.frames and kept[kind] < cfg.videos:
+            video_dir.mkdir(parents=True, exist_ok=True)
+            write_video(video_dir / f"ep{ep.index:04d}_{kind}.mp4", ep.frames, fps)
+            kept[kind] += 1
+
+    start = time.perf_counter()
+    episodes = rollout(agent, cfg, progress=progress, make_env=make_env, on_chunk=on_chunk, on_episode=on_episode)
+    wall = time.perf_counter() - start
+
+    records, paths = [], {}
+    for ep in episodes:
+        record = {"index": ep.index, "seed": ep.seed, "success": ep.success, "failure": ep.failure,
+                  "steps": ep.steps, "chunks": ep.chunks}
+        arrays = ep.arrays()
+        if ep.steps >= 1:
+            record |= task_results(ep.infos)
+            paths[f"ep_{ep.index:04d}"] = view.tips(arrays)
+        if ep.failure is None and ep.steps >= 1:
+            record["metrics"] = episode_metrics(arrays, view, t_act)
+            if per_step is not None:
+                stream = np.concatenate(ep.stream)[: (ep.steps - 1) * per_step + 1]
+                record["metrics"] |= stream_metrics(stream, view, cfg.control_hz, t_act * per_step)
+        records.append(record)
+    measured = [r["metrics"] for r in records if "metrics" in r]
+    summary = summarise(measured)
+    successes = sum(r["success"] for r in records)
+    rate, low, high = success_interval(successes, len(records))
+
+    demos, demo_paths = demo_metrics(agent, view, t_act, per_step)
+    paths |= demo_paths
+    relative = relative_to(summary, demos["metrics"]) if "metrics" in demos else None
+
+    history = {k: np.stack(v) for k, v in episodes[0].rows.items() if k in agent.spec.stored_keys}
+    history = {k: v[: agent.t_obs + 1] for k, v in history.items()} if history else None
+    latency = None
+    if history and len(next(iter(history.values()))) >= agent.t_obs:
+        latency = {"batch": 1, **_latency(agent, history, None, latency_calls)}
+        if per_step is not None:
+            latency["dense"] = _latency(agent, history, view.dt / per_step, latency_calls)
+
+    task = {}
+    modes = [r["mode"] for r in records if r.get("mode", -1) >= 0 and r["success"]]
+    if any("mode" in r for r in records):
+        task = {"mode_entropy": mode_entropy(modes, MODES_OA), "distinct_modes": len(set(modes)),
+                "modes": {str(m): modes.count(m) for m in sorted(set(modes))}}
+    config = json.loads((run_dir / "config.json").read_text())
+    commit, dirty = git_commit()
+    result = {
+        "task": cfg.task, "policy": config["policy_name"], "preset": config["preset"], "run": str(run_dir),
+        "checkpoint": checkpoint, "training_steps": agent.step, "demos": demos, "seed": cfg.seed,
+        "episodes": len(records), "workers": cfg.workers, "t_act": t_act, "control_hz": cfg.control_hz,
+        "git_commit": commit, "git_dirty": dirty, "machine": machine_info(agent.device),
+        "success_rate": rate, "success_interval": [low, high], "successes": successes,
+        "failed_episodes": [{"index": r["index"], "reason": r["failure"]} for r in records if r["failure"]],
+        "metrics": summary, "relative_to_demos": relative, "task_metrics": task, "latency_ms": latency,
+        "wall_s": wall, "files": {"episodes": f"{stem.name}.episodes.jsonl", "paths": f"{stem.name}.paths.npz",
+                                  "videos": f"{video_dir.name}" if any(kept.values()) else None},
+    }
+    lines = "".join(json.dumps(_finite(r)) + "\n" for r in records)
+    write_bytes_atomic(Path(f"{stem}.episodes.jsonl"), lines.encode())
+    _save_npz(Path(f"{stem}.paths.npz"), paths)
+    write_json_atomic(out, _finite(result))
+    return result
+
+
+def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(path)
+
+
+def _finite(value):  # noqa: ANN001, ANN202
+    """JSON has no nan or inf: they become null."""
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, np.generic):
+        return _finite(value.item())
+    return value
+
+
+SUMMARY_METRICS = ("episode_length", "path_length", "instrument_energy", "instrument_jerk", "true_jerk",
+                   "tissue_acceleration", "chunk_join_velocity_jump", "hr_instrument_jerk", "hr_true_jerk",
+                   "hr_chunk_join_velocity_jump")
+
+
+def format_result(result: dict) -> str:
+    """A few lines for the terminal: success with its interval, motion metrics and their ratio to the demos."""
+    low, high = result["success_interval"]
+    lines = [f"{result['task']} / {result['policy']} ({result['preset']}, {result['training_steps']} steps): success "
+             f"{result['successes']}/{result['episodes']} = {result['success_rate']:.0%} "
+             f"(95 % Wilson interval {low:.0%}-{high:.0%})"]
+    if result["failed_episodes"]:
+        lines.append(f"  {len(result['failed_episodes'])} episodes failed to run: "
+                     + "; ".join(f"#{f['index']}: {f['reason']}" for f in result["failed_episodes"][:3]))
+    rel = result.get("relative_to_demos") or {}
+    lines.append(f"  {'metric':<28} {'policy':>10} {'demos':>10} {'ratio':>7}")
+    demo = (result.get("demos") or {}).get("metrics") or {}
+    for k in SUMMARY_METRICS:
+        value = result["metrics"].get(k)
+        if value is None:
+            continue
+        ref, ratio = demo.get(k), rel.get(k)
+        lines.append(f"  {k:<28} {value:>10.4g} {ref if ref is not None else float('nan'):>10.4g} "
+                     f"{ratio if ratio is not None else float('nan'):>7.3g}")
+    for k, v in (result.get("task_metrics") or {}).items():
+        if not isinstance(v, dict):
+            lines.append(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")
+    if result.get("latency_ms"):
+        lat = result["latency_ms"]
+        lines.append(f"  latency (batch 1, agent.act): median {lat['median_ms']:.1f} ms, p95 {lat['p95_ms']:.1f} ms "
+                     f"on {result['machine']['cpu']}")
+    if "error" in (result.get("demos") or {}):
+        lines.append(f"  demonstrations not measured: {result['demos']['error']}")
+    return "\n".join(lines)
+
+
+def evaluate_demos(data: str | Path, task: str, reference: str | Path | None = None, *, t_act: int | None = None,
+                   control_hz: float | None = None) -> dict:
+    """The metrics of every demonstration in `data` (all of them, no split), and each relative to the same
+    metrics of `reference` (default: `data` itself, which gives ratios of 1)."""
+    view = task_view(task)
+    per_step = None if control_hz is None else round(control_hz * view.dt)
+
+    def measure(root: Path) -> tuple[dict, int]:
+        demos = load_demos(Path(root), list(view.needs))
+        records = []
+        for demo in demos:
+            record = episode_metrics(demo.arrays, view, t_act)
+            if per_step is not None:
+                record |= stream_metrics(linear_stream(view.state(demo.arrays), per_step), view, control_hz,
+                                         None if t_act is None else t_act * per_step)
+            records.append(record)
+        return summarise(records), len(demos)
+
+    metrics, count = measure(Path(data))
+    ref_metrics = metrics if reference is None else measure(Path(reference))[0]
+    return {"task": task, "data": str(data), "demos": count, "reference": str(reference or data),
+            "metrics": metrics, "relative_to_reference": relative_to(metrics, ref_metrics)}

@@ -1,0 +1,334 @@
+"""`mpdiff report`: one HTML page with PNG figures for a run directory or a folder of runs.
+
+It reads what `mpdiff train` and `mpdiff eval` wrote (config.json, metrics.jsonl, eval/*.json with their
+episodes, paths and videos) and never re-runs anything. Figures: the results table, motion metrics relative to
+the demonstrations (log scale, as the paper's bar chart), tool-tip paths of rollouts over the demonstrations'
+(as the paper's trajectory figure), BTM success over the marker-target distance threshold (as the paper's
+real-robot figure), OA modes, loss curves; videos are linked from where eval wrote them.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from mpdiff.errors import InputError
+from mpdiff.eval.measure import MOTION
+from mpdiff.io import write_bytes_atomic
+
+BAR_METRICS = ("tissue_acceleration", "instrument_jerk", "instrument_energy", "path_length", "episode_length",
+               "true_jerk", "chunk_join_velocity_jump", "hr_instrument_jerk", "hr_true_jerk")
+LABELS = {"tissue_acceleration": "tissue accel.", "instrument_jerk": "instrument jerk",
+          "instrument_energy": "instrument energy", "path_length": "path length", "episode_length": "episode length",
+          "true_jerk": "true jerk", "chunk_join_velocity_jump": "chunk-join jump",
+          "hr_instrument_jerk": "jerk (high rate)", "hr_true_jerk": "true jerk (high rate)"}
+
+
+def find_runs(root: Path) -> list[Path]:
+    """`root` itself when it is a run directory, else the run directories below it (sorted)."""
+    if (root / "config.json").exists():
+        return [root]
+    runs = sorted(p.parent for p in root.glob("**/config.json") if (p.parent / "metrics.jsonl").exists())
+    if not runs:
+        raise InputError(f"{root}: neither a run directory nor a folder of runs (no config.json found)")
+    return runs
+
+
+def load_results(run: Path) -> list[dict]:
+    """The eval results of a run (eval/*.json written by mpdiff eval), each with its episodes and paths."""
+    results = []
+    for path in sorted((run / "eval").glob("*.json")):
+        if "." in path.stem:
+            continue
+        try:
+            result = json.loads(path.read_text())
+            stem = path.with_suffix("")
+            result["_episodes"] = [json.loads(line) for line in Path(f"{stem}.episodes.jsonl").read_text().splitlines()
+                                   if line.strip()]
+            with np.load(f"{stem}.paths.npz") as paths:
+                result["_paths"] = {k: paths[k] for k in paths.files}
+        except (OSError, json.JSONDecodeError, ValueError, KeyError) as e:
+            raise InputError(f"{path}: unreadable eval result ({e})") from e
+        result["_file"], result["_run"] = path, run
+        results.append(result)
+    return results
+
+
+def _label(result: dict) -> str:
+    return f"{result['_run'].name}: {result['policy']} ({result['preset']})"
+
+
+# -- figures ----------------------------------------------------------------------------------------------------
+
+
+def _plt():  # noqa: ANN202
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def relative_bars(results: list[dict], path: Path) -> bool:
+    """Grouped bars of each motion metric relative to the demonstrations, log scale, 1 = as the demos."""
+    rows = [r for r in results if r.get("relative_to_demos")]
+    metrics = [m for m in BAR_METRICS if any((r["relative_to_demos"] or {}).get(m) for r in rows)]
+    if not rows or not metrics:
+        return False
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.1 * len(metrics) + 2), 4.2))
+    width = 0.8 / len(rows)
+    for i, r in enumerate(rows):
+        values = [r["relative_to_demos"].get(m) or np.nan for m in metrics]
+        ax.bar(np.arange(len(metrics)) + (i - (len(rows) - 1) / 2) * width, values, width, label=_label(r))
+    ax.axhline(1.0, color="black", lw=1, ls="--", label="demonstrations")
+    ax.set_yscale("log")
+    ax.set_xticks(np.arange(len(metrics)), [LABELS[m] for m in metrics], rotation=25, ha="right")
+    ax.set_ylabel("relative to demonstrations")
+    ax.set_title("Motion relative to the training demonstrations (lower is gentler)")
+    ax.legend(fontsize=8)
+    ax.grid(axis="y", which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def tip_paths(result: dict, path: Path) -> bool:
+    """Tool-tip paths (top view, x-y) of the rollouts over those of the demonstrations; one panel per tool."""
+    paths = result["_paths"]
+    demos = [v for k, v in sorted(paths.items()) if k.startswith("demo_")]
+    episodes = {e["index"]: e for e in result["_episodes"]}
+    rollouts = [(episodes.get(int(k[3:]), {}), v) for k, v in sorted(paths.items()) if k.startswith("ep_")]
+    if not rollouts:
+        return False
+    tools = rollouts[0][1].shape[1] // 3 if rollouts[0][1].shape[1] % 3 == 0 else 1
+    dims = 3 if rollouts[0][1].shape[1] % 3 == 0 else 2
+    plt = _plt()
+    fig, axes = plt.subplots(1, tools, figsize=(5.2 * tools, 4.6), squeeze=False)
+    names = ["left tool", "right tool"] if tools == 2 else ["tool"]
+    for t, ax in enumerate(axes[0]):
+        sl = slice(dims * t, dims * t + 2)
+        for d in demos:
+            ax.plot(d[:, sl][:, 0], d[:, sl][:, 1], color="0.6", lw=0.8, alpha=0.6)
+        for ep, x in rollouts:
+            ax.plot(x[:, sl][:, 0], x[:, sl][:, 1], color="tab:green" if ep.get("success") else "tab:red", lw=1.0,
+                    alpha=0.7)
+        ax.plot([], [], color="0.6", label=f"demonstrations ({len(demos)})")
+        ax.plot([], [], color="tab:green", label="rollout, success")
+        ax.plot([], [], color="tab:red", label="rollout, failure")
+        ax.set_title(names[t])
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("y (mm)")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.legend(fontsize=8)
+    fig.suptitle(f"Tool-tip paths, {_label(result)}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def threshold_curve(results: list[dict], path: Path) -> bool:
+    """BTM: fraction of episodes whose worse marker came within d of its target, over d (the paper's real-robot
+    figure; the task's own success test is d = 3 mm)."""
+    rows = [r for r in results if any("closest_distance_mm" in e for e in r["_episodes"])]
+    if not rows:
+        return False
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    d = np.linspace(0, 20, 201)
+    for r in rows:
+        closest = np.array([e.get("closest_distance_mm", np.inf) for e in r["_episodes"]])
+        ax.plot(d, [(closest <= x).mean() for x in d], label=_label(r))
+    ax.axvline(3.0, color="black", lw=1, ls="--", label="success test (3 mm)")
+    ax.set_xlabel("marker-target distance threshold (mm)")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("Success over the distance threshold")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def loss_curves(runs: list[Path], path: Path) -> bool:
+    """Training and validation loss of every run, log scale."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.4, 4))
+    drawn = False
+    for run in runs:
+        records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+        train = [(r["step"], r["loss"]) for r in records if r.get("kind") == "train"]
+        val = [(r["step"], r["loss"]) for r in records if r.get("kind") == "val"]
+        for points, style, kind in ((train, "-", "train"), (val, "o--", "val")):
+            if points:
+                ax.plot(*zip(*points, strict=True), style, label=f"{run.name} {kind}", ms=3)
+                drawn = True
+    if not drawn:
+        plt.close(fig)
+        return False
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title("Loss curves")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def mode_figures(result: dict, path: Path) -> bool:
+    """OA: rollout paths over the obstacles coloured by mode, beside the demonstrations, and a mode histogram."""
+    episodes = {e["index"]: e for e in result["_episodes"]}
+    if not any("mode" in e for e in episodes.values()):
+        return False
+    from mpdiff.envs.oa import OBSTACLES
+
+    plt = _plt()
+    cmap = plt.get_cmap("tab20", 24)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.8))
+    paths = result["_paths"]
+    demo_modes = {k.split("_")[1]: int(v) if np.ndim(v) == 0 else _demo_mode(v) for k, v in paths.items()
+                  if k.startswith("demomode_")}
+    panels = ((axes[0], "demonstrations", [(demo_modes.get(k.split("_")[1], -1), v) for k, v in sorted(paths.items())
+                                           if k.startswith("demo_")]),
+              (axes[1], "rollouts", [(episodes.get(int(k[3:]), {}).get("mode", -1), v)
+                                     for k, v in sorted(paths.items()) if k.startswith("ep_")]))
+    for ax, title, items in panels:
+        for x, y, r in OBSTACLES:
+            ax.add_patch(plt.Circle((1000 * x, 1000 * y), 1000 * r, color="0.3"))
+        for mode, p in items:
+            ax.plot(p[:, 0], p[:, 1], color=cmap(mode) if mode >= 0 else "black", lw=1, alpha=0.8)
+        ax.set_title(f"{title}, coloured by mode")
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("y (mm)")
+        ax.set_aspect("equal")
+    modes = [e.get("mode", -1) for e in episodes.values() if e.get("success")]
+    counts = np.bincount([m for m in modes if m >= 0], minlength=24)
+    demo_counts = np.bincount([m for m in demo_modes.values() if m >= 0], minlength=24)
+    axes[2].bar(np.arange(24) - 0.2, demo_counts / max(1, demo_counts.sum()), 0.4, color="0.6", label="demos")
+    axes[2].bar(np.arange(24) + 0.2, counts / max(1, counts.sum()), 0.4, color=[cmap(i) for i in range(24)],
+                label="successful rollouts")
+    axes[2].set_xlabel("mode")
+    axes[2].set_ylabel("share")
+    axes[2].legend(fontsize=8)
+    axes[2].set_title("Modes")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return True
+
+
+def _demo_mode(code: np.ndarray) -> int:
+    from mpdiff.envs.oa import mode_from_code
+
+    return int(mode_from_code(np.asarray(code)))
+
+
+# -- the page -------------------------------------------------------------------------------------------------------
+
+
+def _fmt(v: object, digits: int = 3) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{digits}g}"
+    return html.escape(str(v))
+
+
+def _table(results: list[dict]) -> str:
+    head = ["run", "task", "policy", "preset", "training steps", "demos", "episodes", "success (95 % CI)",
+            "latency median / p95 (ms)"] + [LABELS.get(m, m.replace("_", " ")) + " (rel.)" for m in MOTION]
+    rows = []
+    for r in results:
+        low, high = r["success_interval"]
+        lat = r.get("latency_ms") or {}
+        rel = r.get("relative_to_demos") or {}
+        cells = [r["_run"].name, r["task"], r["policy"], r["preset"], r["training_steps"],
+                 (r.get("demos") or {}).get("used"), r["episodes"],
+                 f"{r['success_rate']:.0%} ({low:.0%}-{high:.0%})",
+                 f"{_fmt(lat.get('median_ms'))} / {_fmt(lat.get('p95_ms'))}" if lat else "-"] + [rel.get(m)
+                                                                                                 for m in MOTION]
+        rows.append("<tr>" + "".join(f"<td>{_fmt(c)}</td>" for c in cells) + "</tr>")
+    return ("<table><thead><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head) + "</tr></thead><tbody>"
+            + "".join(rows) + "</tbody></table>")
+
+
+def _metrics_table(result: dict) -> str:
+    demo = (result.get("demos") or {}).get("metrics") or {}
+    rel = result.get("relative_to_demos") or {}
+    rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{_fmt(v, 4)}</td><td>{_fmt(demo.get(k), 4)}</td>"
+                   f"<td>{_fmt(rel.get(k))}</td></tr>" for k, v in result["metrics"].items())
+    task = "".join(f"<tr><td>{html.escape(k)}</td><td colspan=3>{_fmt(v, 4)}</td></tr>"
+                   for k, v in (result.get("task_metrics") or {}).items() if not isinstance(v, dict))
+    return ("<table><thead><tr><th>metric</th><th>rollouts</th><th>demonstrations</th><th>ratio</th></tr></thead>"
+            f"<tbody>{rows}{task}</tbody></table>")
+
+
+STYLE = """body{font-family:system-ui,sans-serif;margin:2em;max-width:1400px;color:#222}
+table{border-collapse:collapse;margin:1em 0;font-size:14px}th,td{border:1px solid #ccc;padding:4px 8px;
+text-align:right}th{background:#f0f0f0}td:first-child,th:first-child{text-align:left}img{max-width:100%;
+border:1px solid #ddd;margin:0.5em 0}video{width:256px;margin:4px}.note{color:#555;font-size:13px}"""
+
+
+def write_report(root: Path, out: Path | None = None) -> Path:
+    """Write out/index.html (default root/report) with its figures; returns the page's path."""
+    root = Path(root)
+    if not root.exists():
+        raise InputError(f"{root}: no such directory")
+    runs = find_runs(root)
+    results = [r for run in runs for r in load_results(run)]
+    out = Path(out) if out is not None else root / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>mpdiff report: {html.escape(root.name)}"
+             f"</title><style>{STYLE}</style></head><body><h1>mpdiff report: {html.escape(root.name)}</h1>"]
+    if results:
+        machine = results[0].get("machine") or {}
+        parts.append(f"<p class=note>Evaluated on {html.escape(str(machine.get('cpu')))} "
+                     f"({machine.get('cores')} cores, GPU: {html.escape(str(machine.get('gpu')))}); git commit "
+                     f"{html.escape(str(results[0].get('git_commit')))}"
+                     f"{' (with local changes)' if results[0].get('git_dirty') else ''}. Ratios divide a metric by"
+                     " the same metric of the run's training demonstrations (1 = as the demonstrations).</p>")
+        parts.append("<h2>Results</h2>" + _table(results))
+    else:
+        parts.append("<p>No evaluation results yet: run <code>mpdiff eval RUN --task TASK</code>.</p>")
+    figures = []
+    if relative_bars(results, out / "relative.png"):
+        figures.append(("Motion relative to the demonstrations", "relative.png"))
+    if threshold_curve(results, out / "threshold.png"):
+        figures.append(("Success over the marker-target distance threshold", "threshold.png"))
+    if loss_curves(runs, out / "loss.png"):
+        figures.append(("Loss curves", "loss.png"))
+    for title, name in figures:
+        parts.append(f"<h2>{html.escape(title)}</h2><img src='{name}' alt='{html.escape(title)}'>")
+    for i, r in enumerate(results):
+        parts.append(f"<h2>{html.escape(_label(r))} on {r['task']}</h2>")
+        parts.append(f"<p class=note>{r['episodes']} episodes, seed {r['seed']}, t_act {r['t_act']}, control "
+                     f"{r['control_hz'] or 'at the task rate'} Hz setpoints, {r['workers']} workers, "
+                     f"{r['wall_s']:.0f} s; {len(r['failed_episodes'])} episodes failed to run.</p>")
+        parts.append(_metrics_table(r))
+        if tip_paths(r, out / f"paths_{i}.png"):
+            parts.append(f"<img src='paths_{i}.png' alt='tool-tip paths'>")
+        if mode_figures(r, out / f"modes_{i}.png"):
+            parts.append(f"<img src='modes_{i}.png' alt='modes'>")
+        videos = r.get("files", {}).get("videos")
+        if videos:
+            folder = r["_file"].parent / videos
+            for video in sorted(folder.glob("*.mp4")):
+                rel = os.path.relpath(video, out)
+                parts.append(f"<figure style='display:inline-block'><video controls muted src='{html.escape(rel)}'>"
+                             f"</video><figcaption>{html.escape(video.stem)}</figcaption></figure>")
+    parts.append("</body></html>")
+    page = out / "index.html"
+    write_bytes_atomic(page, "\n".join(parts).encode())
+    return page

@@ -1,0 +1,190 @@
+"""Evaluation end to end on BTM: rollouts record what the demonstrator records, metrics on rollouts and
+demonstrations come from the same code, a killed or hanging worker fails only its episode, the same seed gives
+the same result, high-rate execution, the report and the quickstart."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from envfactories import SHORT, hangs_on_second_episode, short_env
+
+from mpdiff.cli import main
+from mpdiff.data.spec import DatasetSpec
+from mpdiff.envs.record import record_demos, record_episode
+from mpdiff.eval.evaluate import evaluate, evaluate_demos
+from mpdiff.eval.measure import episode_metrics, linear_stream, relative_to, stream_metrics, summarise
+from mpdiff.eval.report import write_report
+from mpdiff.eval.rollout import RESET_SEED, RolloutConfig, rollout
+from mpdiff.eval.tasks import task_view
+from mpdiff.policies.base import PolicyConfig
+
+
+class ReplayAgent:
+    """Plays back recorded actions through the rollout loop, as an Agent would send them."""
+
+    def __init__(self, actions: np.ndarray, spec: DatasetSpec) -> None:
+        self.actions, self.spec, self.calls = actions, spec, 0
+        self.policy = type("P", (), {"config": PolicyConfig(obs_dim=1, action_dim=4, t_obs=2, t_pred=5, t_act=5)})()
+        self.t_obs, self.device = 2, torch.device("cpu")
+
+    def act_batch(self, histories: list, dt_out: float | None = None, generator: object = None) -> np.ndarray:
+        start = 5 * self.calls
+        self.calls += 1
+        chunk = self.actions[start:start + 5]
+        chunk = np.concatenate([chunk, np.repeat(chunk[-1:], 5 - len(chunk), axis=0)]) if len(chunk) < 5 else chunk
+        return np.stack([chunk] * len(histories))
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny MPD run trained briefly on 4 scripted BTM demonstrations."""
+    root = tmp_path_factory.mktemp("eval")
+    record_demos("btm", 4, root / "data", seed=0, workers=1, progress=False)
+    code = main(["train", "--data", str(root / "data"), "--policy", "mpd", "--preset", "tiny", "--steps", "20",
+                 "--out", str(root / "run"), "--no-progress", "--device", "cpu"])
+    assert code == 0
+    return root / "run"
+
+
+def test_a_rollout_records_exactly_what_the_demonstrator_records() -> None:
+    # The expert's episode from reset seed 1000, replayed through the workers as episode 0 (seed 1000), gives
+    # the same rows, so rollouts and demonstrations are measured identically: every ratio is exactly 1.
+    demo, summary = record_episode("btm", RESET_SEED)
+    assert summary["success"]
+    spec = DatasetSpec(dt=0.1, obs_keys=("left_pd_state", "right_pd_state"), action_key="action")
+    episodes = rollout(ReplayAgent(demo["action"], spec), RolloutConfig(task="btm", episodes=1, workers=1),
+                       progress=False)
+    ep = episodes[0]
+    assert ep.success and ep.failure is None and ep.steps == summary["steps"]
+    arrays = ep.arrays()
+    for key in ("left_pd_state", "right_pd_state", "left_tip", "right_tip", "marker_positions", "action",
+                "tissue_velocities"):
+        np.testing.assert_array_equal(arrays[key], demo[key], err_msg=key)
+    view = task_view("btm")
+    mine, theirs = episode_metrics(arrays, view, 5), episode_metrics(demo, view, 5)
+    assert mine == theirs
+    ratios = relative_to(summarise([mine]), summarise([theirs]))
+    assert all(r == 1.0 for k, r in ratios.items() if not k.startswith("hr_")), ratios
+
+
+def test_demonstrations_against_themselves_give_ratios_of_one(tmp_path: Path) -> None:
+    record_demos("btm", 2, tmp_path / "d", seed=3, workers=1, progress=False)
+    result = evaluate_demos(tmp_path / "d", "btm", t_act=5, control_hz=50)
+    assert result["demos"] == 2
+    assert {k: v for k, v in result["relative_to_reference"].items() if v is not None} == \
+        {k: 1.0 for k, v in result["relative_to_reference"].items() if v is not None}
+    assert result["metrics"]["tissue_acceleration"] > 0 and result["metrics"]["hr_true_jerk"] > 0
+
+
+def test_linear_stream_and_its_metrics() -> None:
+    view = task_view("btm")
+    states = np.linspace(view.low, view.high, 4)  # constant velocity: no acceleration anywhere
+    stream = linear_stream(states, 5)
+    assert stream.shape == (16, 4)
+    np.testing.assert_allclose(stream[::5], states)
+    m = stream_metrics(stream, view, 50.0, join_every=5)
+    # from rest (the state before the first step repeated) to a constant velocity: one acceleration at sample 1,
+    # of |step| / dt^2 with a normalised step of 2 / 15 per DoF, then none; no velocity jump at the joins
+    assert m["hr_instrument_energy"] == pytest.approx(np.sqrt(4 * (2 / 15) ** 2) / 0.02**2)
+    assert m["hr_chunk_join_velocity_jump"] < 1e-9
+    # the path length of a straight tool-tip path is its length
+    ep = {"left_pd_state": states[:, :2], "right_pd_state": states[:, 2:],
+          "left_tip": np.array([[0.0, 0, 0], [3, 4, 0], [6, 8, 0], [9, 12, 0]]), "right_tip": np.zeros((4, 3))}
+    assert episode_metrics(ep, view)["path_length"] == pytest.approx(15.0)
+
+
+def test_same_seed_same_result_and_high_rate_metrics(run: Path, tmp_path: Path) -> None:
+    cfg = RolloutConfig(task="btm", episodes=2, workers=2, seed=5, control_hz=50)
+    a = evaluate(run, cfg, tmp_path / "a.json", checkpoint="last", progress=False, latency_calls=5,
+                 make_env=short_env)
+    b = evaluate(run, cfg, tmp_path / "b.json", checkpoint="last", progress=False, latency_calls=5,
+                 make_env=short_env)
+    for key in ("metrics", "success_rate", "relative_to_demos", "failed_episodes"):
+        assert a[key] == b[key], key
+    assert (tmp_path / "a.episodes.jsonl").read_text() == (tmp_path / "b.episodes.jsonl").read_text()
+    other = evaluate(run, RolloutConfig(task="btm", episodes=2, workers=2, seed=6, control_hz=50), tmp_path / "c.json",
+                     checkpoint="last", progress=False, latency_calls=5, make_env=short_env)
+    assert other["metrics"] != a["metrics"]  # the seed matters
+    assert a["episodes"] == 2 and a["metrics"]["episode_length"] == SHORT
+    assert a["metrics"]["hr_true_jerk"] > 0 and a["relative_to_demos"]["hr_true_jerk"] > 0
+    assert a["demos"]["used"] == 3 and a["training_steps"] == 20 and a["latency_ms"]["calls"] == 5
+    saved = json.loads((tmp_path / "a.json").read_text())
+    assert saved["task"] == "btm" and saved["policy"] == "mpd" and saved["machine"]["cores"] >= 1
+    assert set(np.load(tmp_path / "a.paths.npz").files) >= {"ep_0000", "ep_0001", "demo_0000"}
+
+
+def test_a_killed_worker_fails_only_its_episode(run: Path, tmp_path: Path) -> None:
+    killed = []
+
+    def kill_once(workers: list) -> None:
+        if not killed:
+            killed.append(workers[1].process.pid)
+            os.kill(workers[1].process.pid, signal.SIGKILL)
+
+    result = evaluate(run, RolloutConfig(task="btm", episodes=4, workers=2), tmp_path / "k.json", checkpoint="last",
+                      progress=False, latency_calls=5, make_env=short_env, on_chunk=kill_once)
+    assert result["episodes"] == 4
+    assert [f["index"] for f in result["failed_episodes"]] == [1]
+    assert "worker crashed" in result["failed_episodes"][0]["reason"]
+    lines = [json.loads(x) for x in (tmp_path / "k.episodes.jsonl").read_text().splitlines()]
+    assert [e["index"] for e in lines] == [0, 1, 2, 3]
+    assert lines[1]["success"] is False and lines[1]["failure"]
+    assert all(e["steps"] == SHORT for i, e in enumerate(lines) if i != 1)  # the restarted worker ran on
+
+
+def test_a_hanging_worker_times_out_and_is_replaced(run: Path, tmp_path: Path) -> None:
+    start = time.perf_counter()
+    result = evaluate(run, RolloutConfig(task="btm", episodes=3, workers=2, timeout_s=4), tmp_path / "h.json",
+                      checkpoint="last", progress=False, latency_calls=5, make_env=hangs_on_second_episode)
+    assert time.perf_counter() - start < 90
+    assert [f["index"] for f in result["failed_episodes"]] == [1]
+    assert "timed out" in result["failed_episodes"][0]["reason"]
+
+
+def test_eval_cli_videos_and_report_in_a_browser(run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "r" / "btm.json"
+    shutil.copytree(run, tmp_path / "run")
+    run = tmp_path / "run"
+    code = main(["eval", str(run), "--task", "btm", "--episodes", "2", "--workers", "2", "--video", "1",
+                 "--checkpoint", "last", "--no-progress"])
+    assert code == 0
+    result = json.loads((run / "eval" / "btm.json").read_text())
+    videos = sorted((run / "eval" / "btm.videos").glob("*.mp4"))
+    assert result["episodes"] == 2 and len(videos) == 1 and videos[0].stat().st_size > 10_000
+    page = write_report(run)
+    text = page.read_text()
+    assert "<table>" in text and "relative.png" in text and "paths_0.png" in text and "threshold.png" in text
+    assert "btm.videos/" in text
+    for png in ("relative.png", "paths_0.png", "threshold.png", "loss.png"):
+        assert (page.parent / png).stat().st_size > 10_000
+    assert main(["eval", str(run), "--task", "btm", "--control-hz", "33", "--out", str(out)]) == 2
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        pytest.skip("no chromium here to screenshot the report")
+    shot = tmp_path / "shot.png"
+    subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                    f"--user-data-dir={tmp_path / 'chrome'}", "--window-size=1280,2000", f"--screenshot={shot}",
+                    page.as_uri()], check=True, capture_output=True, timeout=120)
+    import matplotlib.image
+
+    pixels = matplotlib.image.imread(shot)
+    assert pixels.shape[:2] == (2000, 1280) and pixels.std() > 0.05  # a page with content, not a blank one
+
+
+def test_quickstart_smoke(tmp_path: Path) -> None:
+    # The README's first command with a tiny budget; `mpdiff quickstart` itself is measured in the notes.
+    code = subprocess.run([sys.executable, "-m", "mpdiff.cli", "quickstart", "--out", str(tmp_path), "--demos", "3",
+                           "--steps", "10", "--preset", "tiny", "--episodes", "2", "--device", "cpu"],
+                          capture_output=True, text=True, timeout=600)
+    assert code.returncode == 0, code.stderr[-2000:]
+    assert "success 0/2" in code.stdout or "success 1/2" in code.stdout or "success 2/2" in code.stdout
+    assert (tmp_path / "run-btm-mpd" / "report" / "index.html").exists()
