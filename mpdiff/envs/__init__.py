@@ -1,7 +1,8 @@
 """Simulated tasks in MuJoCo, as gymnasium environments. Envs know nothing of policies.
 
 `import mpdiff.envs` registers them: gymnasium.make("mpdiff/BimanualTissueManipulation-v0"), or
-mpdiff.envs.make("btm"); likewise RopeThreading-v0 ("rt").
+mpdiff.envs.make("btm"); likewise RopeThreading-v0 ("rt") and ObstacleAvoidance-v0 ("oa", the MPD authors'
+obstacle-avoidance scene for their 74 human demonstrations).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import gymnasium  # noqa: E402
 ENVS = {
     "btm": ("mpdiff/BimanualTissueManipulation-v0", "mpdiff.envs.btm:BimanualTissueManipulationEnv", 150),
     "rt": ("mpdiff/RopeThreading-v0", "mpdiff.envs.rt:RopeThreadingEnv", 250),
+    "oa": ("mpdiff/ObstacleAvoidance-v0", "mpdiff.envs.oa:ObstacleAvoidanceEnv", 150),
 }
 
 for _short, (_id, _entry, _steps) in ENVS.items():

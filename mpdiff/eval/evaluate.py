@@ -70,17 +70,22 @@ def demo_metrics(agent: Agent, view: TaskView, t_act: int, per_step: int | None)
     except InputError as e:
         return {"data": str(data), "error": str(e)}, {}
     train, _ = split_demos(demos, agent.spec.val_fraction, seed)
-    records, paths = [], {}
+    records, paths, modes = [], {}, []
     for i, demo in enumerate(train):
         record = episode_metrics(demo.arrays, view, t_act)
+        if view.mode is not None:
+            modes.append(view.mode(demo.arrays))
+            paths[f"demomode_{i:04d}"] = np.array(modes[-1])
         if per_step is not None:
             record |= stream_metrics(linear_stream(view.state(demo.arrays), per_step), view, per_step / view.dt,
                                      t_act * per_step)
         records.append(record)
         paths[f"demo_{i:04d}"] = view.tips(demo.arrays)
-        if "mode" in demo.arrays:
-            paths[f"demomode_{i:04d}"] = np.asarray(demo.arrays["mode"])[-1]
-    return {"data": str(data), "used": len(train), "metrics": summarise(records)}, paths
+    out = {"data": str(data), "used": len(train), "metrics": summarise(records)}
+    if view.mode is not None:
+        valid = [m for m in modes if m >= 0]
+        out |= {"mode_entropy": mode_entropy(valid, MODES_OA), "distinct_modes": len(set(valid))}
+    return out, paths
 
 
 def write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:

@@ -198,14 +198,13 @@ def mode_figures(result: dict, path: Path) -> bool:
     cmap = plt.get_cmap("tab20", 24)
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.8))
     paths = result["_paths"]
-    demo_modes = {k.split("_")[1]: int(v) if np.ndim(v) == 0 else _demo_mode(v) for k, v in paths.items()
-                  if k.startswith("demomode_")}
+    demo_modes = {k.split("_")[1]: int(v) for k, v in paths.items() if k.startswith("demomode_")}
     panels = ((axes[0], "demonstrations", [(demo_modes.get(k.split("_")[1], -1), v) for k, v in sorted(paths.items())
                                            if k.startswith("demo_")]),
               (axes[1], "rollouts", [(episodes.get(int(k[3:]), {}).get("mode", -1), v)
                                      for k, v in sorted(paths.items()) if k.startswith("ep_")]))
     for ax, title, items in panels:
-        for x, y, r in OBSTACLES:
+        for x, y, r in OBSTACLES.values():
             ax.add_patch(plt.Circle((1000 * x, 1000 * y), 1000 * r, color="0.3"))
         for mode, p in items:
             ax.plot(p[:, 0], p[:, 1], color=cmap(mode) if mode >= 0 else "black", lw=1, alpha=0.8)
@@ -227,12 +226,6 @@ def mode_figures(result: dict, path: Path) -> bool:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return True
-
-
-def _demo_mode(code: np.ndarray) -> int:
-    from mpdiff.envs.oa import mode_from_code
-
-    return int(mode_from_code(np.asarray(code)))
 
 
 # -- the page -------------------------------------------------------------------------------------------------------

@@ -29,6 +29,7 @@ class TaskView:
     needs: tuple[str, ...]  # keys the motion metrics read (the tissue key included)
     tissue_key: str | None = None
     start: Callable[[dict[str, np.ndarray]], np.ndarray] | None = None  # obs -> (D,) commanded state at reset
+    mode: Callable[[dict[str, np.ndarray]], int] | None = None  # episode -> pass mode (oa), -1 if incomplete
 
     def normalise(self, raw: np.ndarray) -> np.ndarray:
         """(..., D) raw actions or states -> [-1, 1] over the action box."""
@@ -67,7 +68,7 @@ def _rt() -> TaskView:
 
 
 def _oa() -> TaskView:
-    from mpdiff.envs.oa import CONTROL_DT, WORKSPACE_HIGH, WORKSPACE_LOW
+    from mpdiff.envs.oa import CONTROL_DT, WORKSPACE_HIGH, WORKSPACE_LOW, classify_mode
 
     def state(ep: dict) -> np.ndarray:
         # No commanded-state observation: the commanded target of step k is the previous action, clipped to the
@@ -78,7 +79,8 @@ def _oa() -> TaskView:
 
     return TaskView("oa", CONTROL_DT, np.asarray(WORKSPACE_LOW, np.float64), np.asarray(WORKSPACE_HIGH, np.float64),
                     state=state, tips=lambda ep: 1000.0 * np.asarray(ep["agent_pos"], np.float64),
-                    tissue=None, needs=("agent_pos", "action"), start=lambda obs: obs["agent_pos"])
+                    tissue=None, needs=("agent_pos", "action"), start=lambda obs: obs["agent_pos"],
+                    mode=lambda ep: classify_mode(np.asarray(ep["agent_pos"], np.float64)))
 
 
 VIEWS: dict[str, Callable[[], TaskView]] = {"btm": _btm, "rt": _rt, "oa": _oa}
