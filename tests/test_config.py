@@ -35,3 +35,20 @@ def test_dotted_overrides_are_typed_and_validated() -> None:
 def test_override_needs_key_and_value() -> None:
     with pytest.raises(InputError, match="--section.key=value"):
         parse_override("--net.d_model")
+
+
+@pytest.mark.parametrize("preset", ["paper", "cpu", "tiny"])
+@pytest.mark.parametrize("policy", ["mpd", "beso", "dp_t", "dp_c"])
+def test_obstacle_avoidance_presets_follow_the_authors(policy: str, preset: str) -> None:
+    # reference-mpd.md §1.9 and §3.3: dt 1/30 s, t_obs 3, t_pred 12, and N 12 ProDMP basis functions for MPD
+    from paths import OA
+
+    from mpdiff.train import resolve_config
+
+    cfg, demos = resolve_config(str(OA), policy, preset, task="oa", num_demos=2)
+    p = cfg.policy
+    assert cfg.dataset.dt == pytest.approx(1 / 30) and p["dt"] == pytest.approx(1 / 30)
+    assert (p["t_obs"], p["t_pred"], p["obs_dim"], p["action_dim"]) == (3, 12, 2, 2)
+    if policy == "mpd":
+        assert p["prodmp"]["num_basis"] == 12
+    assert cfg.dataset.obs_keys == ("agent_pos",) and len(demos) == 2

@@ -188,3 +188,30 @@ def test_quickstart_smoke(tmp_path: Path) -> None:
     assert code.returncode == 0, code.stderr[-2000:]
     assert "success 0/2" in code.stdout or "success 1/2" in code.stdout or "success 2/2" in code.stdout
     assert (tmp_path / "run-btm-mpd" / "report" / "index.html").exists()
+
+
+def test_bad_eval_inputs_exit_2_with_one_line(run: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from paths import OA
+
+    cases = [["eval", str(tmp_path / "none"), "--task", "btm"],
+             ["eval", str(run), "--task", "btm", "--out", str(tmp_path / "result.txt")],
+             ["eval", str(run), "--task", "btm", "--episodes", "0"],
+             ["eval", str(run), "--task", "oa"],  # trained at 10 Hz, the task steps at 30 Hz
+             ["report", str(tmp_path / "none")],
+             ["eval-demos", str(OA), "--task", "btm"]]  # the OA demonstrations lack BTM's keys
+    for argv in cases:
+        capsys.readouterr()
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("mpdiff: error:"), (argv, err)
+    assert not (run / "eval").exists()
+
+
+def test_the_human_demonstrations_measured_against_themselves(tmp_path: Path) -> None:
+    from paths import OA
+
+    assert main(["eval-demos", str(OA), "--task", "oa", "--t-act", "12", "--out", str(tmp_path / "oa.json")]) == 0
+    result = json.loads((tmp_path / "oa.json").read_text())
+    assert result["demos"] == 74
+    ratios = [v for v in result["relative_to_reference"].values() if v is not None]
+    assert len(ratios) == 7 and all(v == 1.0 for v in ratios)  # no tissue metric on oa

@@ -122,7 +122,6 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
     out = Path(out) if out is not None else run_dir / "eval" / f"{cfg.task}.json"
     if out.suffix != ".json":
         raise InputError(f"--out: expected a .json path, got {out}")
-    out.parent.mkdir(parents=True, exist_ok=True)
     stem = out.with_suffix("")
     t_act = cfg.t_act or agent.policy.config.t_act
     per_step = None if cfg.control_hz is None else round(cfg.control_hz * view.dt)
@@ -190,6 +189,7 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
         "wall_s": wall, "files": {"episodes": f"{stem.name}.episodes.jsonl", "paths": f"{stem.name}.paths.npz",
                                   "videos": f"{video_dir.name}" if any(kept.values()) else None},
     }
+    out.parent.mkdir(parents=True, exist_ok=True)
     lines = "".join(json.dumps(_finite(r)) + "\n" for r in records)
     write_bytes_atomic(Path(f"{stem}.episodes.jsonl"), lines.encode())
     _save_npz(Path(f"{stem}.paths.npz"), paths)
