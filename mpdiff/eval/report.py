@@ -74,6 +74,16 @@ def _plt():  # noqa: ANN202
     return plt
 
 
+def _finish(fig, ax, path: Path, title: str) -> bool:  # noqa: ANN001
+    """Legend and title, then save as PNG and close."""
+    ax.legend(fontsize=8)
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    _plt().close(fig)
+    return True
+
+
 def relative_bars(results: list[dict], path: Path) -> bool:
     """Grouped bars of each motion metric relative to the demonstrations, log scale, 1 = as the demos."""
     rows = [r for r in results if r.get("relative_to_demos")]
@@ -90,13 +100,8 @@ def relative_bars(results: list[dict], path: Path) -> bool:
     ax.set_yscale("log")
     ax.set_xticks(np.arange(len(metrics)), [LABELS[m] for m in metrics], rotation=25, ha="right")
     ax.set_ylabel("relative to demonstrations")
-    ax.set_title("Motion relative to the training demonstrations (lower is gentler)")
-    ax.legend(fontsize=8)
     ax.grid(axis="y", which="both", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return True
+    return _finish(fig, ax, path, "Motion relative to the training demonstrations (lower is gentler)")
 
 
 def tip_paths(result: dict, path: Path) -> bool:
@@ -151,12 +156,7 @@ def threshold_curve(results: list[dict], path: Path) -> bool:
     ax.set_ylabel("success rate")
     ax.set_ylim(0, 1.02)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title("Success over the distance threshold")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return True
+    return _finish(fig, ax, path, "Success over the distance threshold")
 
 
 def loss_curves(runs: list[Path], path: Path) -> bool:
@@ -179,12 +179,7 @@ def loss_curves(runs: list[Path], path: Path) -> bool:
     ax.set_xlabel("step")
     ax.set_ylabel("loss")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
-    ax.set_title("Loss curves")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return True
+    return _finish(fig, ax, path, "Loss curves")
 
 
 def mode_figures(result: dict, path: Path) -> bool:

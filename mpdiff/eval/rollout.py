@@ -134,6 +134,15 @@ def rollout(agent: Agent, cfg: RolloutConfig, *, progress: bool = True, make_env
         slot.worker.restart()
         finish(slot, reason)
 
+    def reply_or_fail(slot: _Slot, reason: str | None, deadline: float) -> tuple | None:
+        """The worker's reply to the request just sent, or None after failing the slot's episode."""
+        reply = None
+        if reason is None:
+            reply, reason = slot.worker.receive(deadline)
+        if reason is not None:
+            fail(slot, reason)
+        return reply
+
     def start_episodes() -> None:
         """Reset idle slots with the next episode indices (in slot order, so assignment is deterministic)."""
         pending = []
@@ -144,11 +153,8 @@ def rollout(agent: Agent, cfg: RolloutConfig, *, progress: bool = True, make_env
                 reason = slot.worker.send(("reset", slot.episode.seed))
                 pending.append((slot, reason, time.monotonic() + cfg.timeout_s))
         for slot, reason, deadline in pending:
-            reply = None
-            if reason is None:
-                reply, reason = slot.worker.receive(deadline)
-            if reason is not None:
-                fail(slot, reason)
+            reply = reply_or_fail(slot, reason, deadline)
+            if reply is None:
                 continue
             _, obs, frame = reply
             slot.obs = obs
@@ -173,7 +179,7 @@ def rollout(agent: Agent, cfg: RolloutConfig, *, progress: bool = True, make_env
             if per_step is None:
                 chunks, paths = agent.act_batch(histories, generator=generator), None
             else:
-                dense = agent.act_batch(histories, dt_out=1.0 / (per_step / view.dt), generator=generator)
+                dense = agent.act_batch(histories, dt_out=view.dt / per_step, generator=generator)
                 chunks, paths = dense[:, per_step - 1::per_step], dense
             if on_chunk is not None:
                 on_chunk(workers)
@@ -185,11 +191,8 @@ def rollout(agent: Agent, cfg: RolloutConfig, *, progress: bool = True, make_env
                 pending.append((slot, actions, steps, slot.worker.send(("steps", actions, steps)),
                                 time.monotonic() + cfg.timeout_s))
             for slot, actions, steps, reason, deadline in pending:
-                reply = None
-                if reason is None:
-                    reply, reason = slot.worker.receive(deadline)
-                if reason is not None:
-                    fail(slot, reason)
+                reply = reply_or_fail(slot, reason, deadline)
+                if reply is None:
                     continue
                 ended = _record(slot, reply[1], actions, steps, spec, view, keep)
                 if ended or slot.episode.chunks >= max_chunks:
