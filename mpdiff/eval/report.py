@@ -187,40 +187,42 @@ def mode_figures(result: dict, path: Path) -> bool:
     episodes = {e["index"]: e for e in result["_episodes"]}
     if not any("mode" in e for e in episodes.values()):
         return False
-    from mpdiff.envs.oa import OBSTACLES
+    from mpdiff.envs.oa import FINISH_Y, OBSTACLES
 
     plt = _plt()
     cmap = plt.get_cmap("tab20", 24)
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.8))
+    fig = plt.figure(figsize=(15, 5.2))
+    left = fig.add_subplot(1, 3, 1)
+    middle = fig.add_subplot(1, 3, 2, sharex=left, sharey=left)
+    hist = fig.add_subplot(1, 3, 3)
     paths = result["_paths"]
     demo_modes = {k.split("_")[1]: int(v) for k, v in paths.items() if k.startswith("demomode_")}
-    panels = ((axes[0], "demonstrations", [(demo_modes.get(k.split("_")[1], -1), v) for k, v in sorted(paths.items())
-                                           if k.startswith("demo_")]),
-              (axes[1], "rollouts", [(episodes.get(int(k[3:]), {}).get("mode", -1), v)
-                                     for k, v in sorted(paths.items()) if k.startswith("ep_")]))
-    for ax, title, items in panels:
+    demos = [(demo_modes.get(k.split("_")[1], -1), True, v) for k, v in sorted(paths.items()) if k.startswith("demo_")]
+    rollouts = [(episodes.get(int(k[3:]), {}).get("mode", -1), bool(episodes.get(int(k[3:]), {}).get("success")), v)
+                for k, v in sorted(paths.items()) if k.startswith("ep_")]
+    for ax, title, items in ((left, f"demonstrations ({len(demos)})", demos),
+                             (middle, f"rollouts ({len(rollouts)}, failures dashed)", rollouts)):
         for x, y, r in OBSTACLES.values():
             ax.add_patch(plt.Circle((1000 * x, 1000 * y), 1000 * r, color="0.3"))
-        for mode, p in items:
-            ax.plot(p[:, 0], p[:, 1], color=cmap(mode) if mode >= 0 else "black", lw=1, alpha=0.8)
+        ax.axhline(1000 * FINISH_Y, color="black", lw=0.8, ls=":")
+        for mode, success, p in items:
+            if success and mode >= 0:
+                ax.plot(p[:, 0], p[:, 1], color=cmap(mode), lw=1.1, alpha=0.9)
+            else:
+                ax.plot(p[:, 0], p[:, 1], color="0.55", lw=0.8, ls="--", alpha=0.8)
         ax.set_title(f"{title}, coloured by mode")
         ax.set_xlabel("x (mm)")
         ax.set_ylabel("y (mm)")
-        ax.set_aspect("equal")
+        ax.set_aspect("equal", adjustable="box")
     modes = [e.get("mode", -1) for e in episodes.values() if e.get("success")]
     counts = np.bincount([m for m in modes if m >= 0], minlength=24)
     demo_counts = np.bincount([m for m in demo_modes.values() if m >= 0], minlength=24)
-    axes[2].bar(np.arange(24) - 0.2, demo_counts / max(1, demo_counts.sum()), 0.4, color="0.6", label="demos")
-    axes[2].bar(np.arange(24) + 0.2, counts / max(1, counts.sum()), 0.4, color=[cmap(i) for i in range(24)],
-                label="successful rollouts")
-    axes[2].set_xlabel("mode")
-    axes[2].set_ylabel("share")
-    axes[2].legend(fontsize=8)
-    axes[2].set_title("Modes")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return True
+    hist.bar(np.arange(24) - 0.2, demo_counts / max(1, demo_counts.sum()), 0.4, color="0.6", label="demos")
+    hist.bar(np.arange(24) + 0.2, counts / max(1, counts.sum()), 0.4, color=[cmap(i) for i in range(24)],
+             label="successful rollouts")
+    hist.set_xlabel("mode (l1 * 12 + l2 * 4 + l3)")
+    hist.set_ylabel("share")
+    return _finish(fig, hist, path, "Modes")
 
 
 # -- the page -------------------------------------------------------------------------------------------------------
