@@ -162,6 +162,9 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
     demos, demo_paths = demo_metrics(agent, view, t_act, per_step)
     paths |= demo_paths
     relative = relative_to(summary, demos["metrics"]) if "metrics" in demos else None
+    # The demonstrations are all successes; failed episodes run to the time limit and weigh on sums.
+    summary_ok = summarise([r["metrics"] for r in records if "metrics" in r and r["success"]])
+    relative_ok = relative_to(summary_ok, demos["metrics"]) if "metrics" in demos and summary_ok else None
 
     history = {k: np.stack(v) for k, v in episodes[0].rows.items() if k in agent.spec.stored_keys}
     history = {k: v[: agent.t_obs + 1] for k, v in history.items()} if history else None
@@ -185,7 +188,8 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
         "git_commit": commit, "git_dirty": dirty, "machine": machine_info(agent.device),
         "success_rate": rate, "success_interval": [low, high], "successes": successes,
         "failed_episodes": [{"index": r["index"], "reason": r["failure"]} for r in records if r["failure"]],
-        "metrics": summary, "relative_to_demos": relative, "task_metrics": task, "latency_ms": latency,
+        "metrics": summary, "relative_to_demos": relative, "metrics_successful": summary_ok,
+        "relative_to_demos_successful": relative_ok, "task_metrics": task, "latency_ms": latency,
         "wall_s": wall, "files": {"episodes": f"{stem.name}.episodes.jsonl", "paths": f"{stem.name}.paths.npz",
                                   "videos": f"{video_dir.name}" if any(kept.values()) else None},
     }
@@ -231,15 +235,17 @@ def format_result(result: dict) -> str:
         lines.append(f"  {len(result['failed_episodes'])} episodes failed to run: "
                      + "; ".join(f"#{f['index']}: {f['reason']}" for f in result["failed_episodes"][:3]))
     rel = result.get("relative_to_demos") or {}
-    lines.append(f"  {'metric':<28} {'policy':>10} {'demos':>10} {'ratio':>7}")
+    rel_ok = result.get("relative_to_demos_successful") or {}
+    lines.append(f"  {'metric':<28} {'policy':>10} {'demos':>10} {'ratio':>7} {'ratio, successes':>17}")
     demo = (result.get("demos") or {}).get("metrics") or {}
     for k in SUMMARY_METRICS:
         value = result["metrics"].get(k)
         if value is None:
             continue
-        ref, ratio = demo.get(k), rel.get(k)
-        lines.append(f"  {k:<28} {value:>10.4g} {ref if ref is not None else float('nan'):>10.4g} "
-                     f"{ratio if ratio is not None else float('nan'):>7.3g}")
+        nan = float("nan")
+        ref, ratio, ratio_ok = demo.get(k), rel.get(k), rel_ok.get(k)
+        lines.append(f"  {k:<28} {value:>10.4g} {nan if ref is None else ref:>10.4g} "
+                     f"{nan if ratio is None else ratio:>7.3g} {nan if ratio_ok is None else ratio_ok:>17.3g}")
     for k, v in (result.get("task_metrics") or {}).items():
         if not isinstance(v, dict):
             lines.append(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")

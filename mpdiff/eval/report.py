@@ -257,11 +257,14 @@ def _table(results: list[dict]) -> str:
 def _metrics_table(result: dict) -> str:
     demo = (result.get("demos") or {}).get("metrics") or {}
     rel = result.get("relative_to_demos") or {}
+    ok, rel_ok = result.get("metrics_successful") or {}, result.get("relative_to_demos_successful") or {}
     rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{_fmt(v, 4)}</td><td>{_fmt(demo.get(k), 4)}</td>"
-                   f"<td>{_fmt(rel.get(k))}</td></tr>" for k, v in result["metrics"].items())
-    task = "".join(f"<tr><td>{html.escape(k)}</td><td colspan=3>{_fmt(v, 4)}</td></tr>"
+                   f"<td>{_fmt(rel.get(k))}</td><td>{_fmt(ok.get(k), 4)}</td><td>{_fmt(rel_ok.get(k))}</td></tr>"
+                   for k, v in result["metrics"].items())
+    task = "".join(f"<tr><td>{html.escape(k)}</td><td colspan=5>{_fmt(v, 4)}</td></tr>"
                    for k, v in (result.get("task_metrics") or {}).items() if not isinstance(v, dict))
-    return ("<table><thead><tr><th>metric</th><th>rollouts</th><th>demonstrations</th><th>ratio</th></tr></thead>"
+    return ("<table><thead><tr><th>metric</th><th>all rollouts</th><th>demonstrations</th><th>ratio</th>"
+            "<th>successful rollouts</th><th>ratio</th></tr></thead>"
             f"<tbody>{rows}{task}</tbody></table>")
 
 
