@@ -91,7 +91,7 @@ def mode_entropy(modes: list[int], num_modes: int = MODES_OA) -> float:
         return 0.0
     counts = np.bincount(np.asarray(modes, int), minlength=num_modes).astype(np.float64)
     p = counts[counts > 0] / counts.sum()
-    return float(-(p * np.log(p)).sum() / math.log(num_modes))
+    return float(0.0 - (p * np.log(p)).sum() / math.log(num_modes))  # 0.0 - x: no -0.0 for one mode
 
 
 def relative(value: float, demos: float) -> float:
