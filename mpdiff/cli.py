@@ -205,9 +205,9 @@ def _split_overrides(extra: list[str]) -> dict:
 
 
 def _cmd_train(args: argparse.Namespace, extra: list[str]) -> int:
-    from mpdiff.config import from_dict, to_dict
+    from mpdiff.config import to_dict
     from mpdiff.runtime import resolve_device
-    from mpdiff.train import RunConfig, resolve_config, train
+    from mpdiff.train import load_run_config, resolve_config, train
 
     overrides = _split_overrides(extra)
     device = resolve_device(args.device)
@@ -215,15 +215,7 @@ def _cmd_train(args: argparse.Namespace, extra: list[str]) -> int:
         run_dir = Path(args.resume)
         if args.data or overrides:
             raise InputError("--resume: continues with the run's saved config; drop --data and overrides")
-        try:
-            saved = json.loads((run_dir / "config.json").read_text())
-            saved.pop("mpdiff_run", None)
-            cfg = from_dict(RunConfig, saved)
-        except FileNotFoundError as e:
-            raise InputError(f"{run_dir / 'config.json'}: missing; is {run_dir} a training run?") from e
-        except json.JSONDecodeError as e:
-            raise InputError(f"{run_dir / 'config.json'}: corrupt ({e})") from e
-        demos = None
+        cfg, demos = load_run_config(run_dir), None
     else:
         if not args.data:
             raise InputError("--data: required (or --resume RUN_DIR)")

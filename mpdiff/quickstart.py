@@ -13,10 +13,6 @@ import shutil
 import time
 from pathlib import Path
 
-from mpdiff.config import from_dict
-
-PHASES = ("demonstrations", "training", "evaluation", "report")
-
 
 def _say(text: str) -> None:
     print(f"\n== {text}", flush=True)
@@ -31,7 +27,7 @@ def quickstart(out: Path, *, task: str = "btm", policy: str = "mpd", demos: int 
     from mpdiff.eval.report import write_report
     from mpdiff.eval.rollout import RolloutConfig
     from mpdiff.runtime import resolve_device
-    from mpdiff.train import RunConfig, resolve_config, train
+    from mpdiff.train import load_run_config, resolve_config, train
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -55,9 +51,7 @@ def quickstart(out: Path, *, task: str = "btm", policy: str = "mpd", demos: int 
     dev = resolve_device(device)
     _say(f"2/4 train {policy} ({preset} profile) on {dev} -> {run}")
     if (run / "config.json").exists():
-        saved = json.loads((run / "config.json").read_text())
-        saved.pop("mpdiff_run", None)
-        cfg = from_dict(RunConfig, saved)
+        cfg = load_run_config(run)
         state = run / "checkpoints" / "last" / "state.json"
         done = json.loads(state.read_text()).get("step", 0) if state.exists() else 0
         if done >= cfg.train.steps:

@@ -114,6 +114,19 @@ def resolve_config(data: str, policy_name: str, preset: str = "cpu", task: str |
     return run, demos
 
 
+def load_run_config(run_dir: Path) -> RunConfig:
+    """The saved config.json of a run. Raises InputError when it is missing or corrupt."""
+    path = Path(run_dir) / "config.json"
+    try:
+        saved = json.loads(path.read_text())
+    except FileNotFoundError as e:
+        raise InputError(f"{path}: missing; is {run_dir} a training run?") from e
+    except json.JSONDecodeError as e:
+        raise InputError(f"{path}: corrupt ({e})") from e
+    saved.pop("mpdiff_run", None)
+    return from_dict(RunConfig, saved)
+
+
 def _dotted(tree: dict, prefix: str = "") -> dict[str, Any]:
     out = {}
     for key, value in tree.items():

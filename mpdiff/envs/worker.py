@@ -75,7 +75,7 @@ class Worker:
         self.task, self.render, self.make_env, self.timeout_s = task, render, make_env, timeout_s
         self.start()
 
-    startup_s = 300.0  # importing torch and MuJoCo and building the env may take a while on a busy machine
+    startup_s = 300.0  # importing MuJoCo and building the env may take a while on a busy machine
 
     def start(self) -> None:
         self.ready = False

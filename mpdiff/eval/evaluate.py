@@ -25,9 +25,9 @@ from mpdiff.data.demos import load_demos
 from mpdiff.data.windows import split_demos
 from mpdiff.errors import InputError
 from mpdiff.eval.latency import time_calls
-from mpdiff.eval.measure import episode_metrics, linear_stream, relative_to, stream_metrics, summarise
+from mpdiff.eval.measure import demo_record, episode_metrics, relative_to, stream_metrics, summarise
 from mpdiff.eval.metrics import MODES_OA, mode_entropy, success_interval
-from mpdiff.eval.rollout import Episode, RolloutConfig, rollout
+from mpdiff.eval.rollout import Episode, RolloutConfig, rollout, setpoints_per_step
 from mpdiff.eval.tasks import TaskView, task_view
 from mpdiff.io import write_bytes_atomic, write_json_atomic
 from mpdiff.runtime import machine_info
@@ -60,9 +60,9 @@ def task_results(infos: list[dict]) -> dict:
     return out
 
 
-def demo_metrics(agent: Agent, view: TaskView, t_act: int, per_step: int | None) -> tuple[dict, dict]:
-    """Metrics of the run's training demonstrations (the same split as training) and their tool-tip paths."""
-    run = json.loads((agent.run_dir / "config.json").read_text())
+def demo_metrics(agent: Agent, run: dict, view: TaskView, t_act: int, per_step: int | None) -> tuple[dict, dict]:
+    """Metrics of the run's training demonstrations (the same split as training, from the run's config.json
+    `run`) and their tool-tip paths."""
     data, num, seed = Path(run["data"]), run.get("num_demos"), run["train"]["seed"]
     keys = sorted(set(view.needs) | set(agent.spec.stored_keys))
     try:
@@ -72,14 +72,10 @@ def demo_metrics(agent: Agent, view: TaskView, t_act: int, per_step: int | None)
     train, _ = split_demos(demos, agent.spec.val_fraction, seed)
     records, paths, modes = [], {}, []
     for i, demo in enumerate(train):
-        record = episode_metrics(demo.arrays, view, t_act)
         if view.mode is not None:
             modes.append(view.mode(demo.arrays))
             paths[f"demomode_{i:04d}"] = np.array(modes[-1])
-        if per_step is not None:
-            record |= stream_metrics(linear_stream(view.state(demo.arrays), per_step), view, per_step / view.dt,
-                                     t_act * per_step)
-        records.append(record)
+        records.append(demo_record(demo.arrays, view, t_act, per_step))
         paths[f"demo_{i:04d}"] = view.tips(demo.arrays)
     out = {"data": str(data), "used": len(train), "metrics": summarise(records)}
     if view.mode is not None:
@@ -124,7 +120,8 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
         raise InputError(f"--out: expected a .json path, got {out}")
     stem = out.with_suffix("")
     t_act = cfg.t_act or agent.policy.config.t_act
-    per_step = None if cfg.control_hz is None else round(cfg.control_hz * view.dt)
+    per_step = setpoints_per_step(cfg.control_hz, view.dt)
+    config = json.loads((run_dir / "config.json").read_text())
     video_dir = Path(f"{stem}.videos")
     kept = {"success": 0, "failure": 0}
     fps = round(1 / view.dt)
@@ -159,7 +156,7 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
     successes = sum(r["success"] for r in records)
     rate, low, high = success_interval(successes, len(records))
 
-    demos, demo_paths = demo_metrics(agent, view, t_act, per_step)
+    demos, demo_paths = demo_metrics(agent, config, view, t_act, per_step)
     paths |= demo_paths
     relative = relative_to(summary, demos["metrics"]) if "metrics" in demos else None
     # The demonstrations are all successes; failed episodes run to the time limit and weigh on sums.
@@ -179,7 +176,6 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
     if any("mode" in r for r in records):
         task = {"mode_entropy": mode_entropy(modes, MODES_OA), "distinct_modes": len(set(modes)),
                 "modes": {str(m): modes.count(m) for m in sorted(set(modes))}}
-    config = json.loads((run_dir / "config.json").read_text())
     commit, dirty = git_commit()
     result = {
         "task": cfg.task, "policy": config["policy_name"], "preset": config["preset"], "run": str(run_dir),
@@ -267,14 +263,7 @@ def evaluate_demos(data: str | Path, task: str, reference: str | Path | None = N
 
     def measure(root: Path) -> tuple[dict, int]:
         demos = load_demos(Path(root), list(view.needs))
-        records = []
-        for demo in demos:
-            record = episode_metrics(demo.arrays, view, t_act)
-            if per_step is not None:
-                record |= stream_metrics(linear_stream(view.state(demo.arrays), per_step), view, control_hz,
-                                         None if t_act is None else t_act * per_step)
-            records.append(record)
-        return summarise(records), len(demos)
+        return summarise([demo_record(d.arrays, view, t_act, per_step) for d in demos]), len(demos)
 
     metrics, count = measure(Path(data))
     ref_metrics = metrics if reference is None else measure(Path(reference))[0]

@@ -65,6 +65,17 @@ def linear_stream(states: np.ndarray, per_step: int) -> np.ndarray:
     return np.stack([np.interp(s, np.arange(len(states)), states[:, d]) for d in range(states.shape[1])], axis=1)
 
 
+def demo_record(episode: dict[str, np.ndarray], view: TaskView, t_act: int | None = None,
+                per_step: int | None = None) -> dict[str, float]:
+    """The metrics of a demonstration: `episode_metrics`, and with per_step those of its linearly interpolated
+    stream at per_step setpoints per control step (what the env executes for it)."""
+    record = episode_metrics(episode, view, t_act)
+    if per_step is not None:
+        record |= stream_metrics(linear_stream(view.state(episode), per_step), view, per_step / view.dt,
+                                 None if t_act is None else t_act * per_step)
+    return record
+
+
 def summarise(records: list[dict[str, float]]) -> dict[str, float | None]:
     """Mean over episodes of every metric any record holds (records lacking it, or nan, are left out)."""
     keys = sorted({k for r in records for k in r})

@@ -67,7 +67,11 @@ class Episode:
     success: bool = False
     failure: str | None = None  # why the episode could not finish (worker crash, timeout, error)
     chunks: int = 0
-    steps: int = 0
+
+    @property
+    def steps(self) -> int:
+        """Control steps executed."""
+        return len(self.infos)
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {k: np.stack(v) for k, v in self.rows.items() if v}
@@ -85,8 +89,19 @@ class _Slot:
         self.history: dict[str, list] = {}
 
 
-def _history(slot: _Slot, keep: int) -> dict[str, np.ndarray]:
-    return {k: np.stack(v[-keep:]) for k, v in slot.history.items()}
+def _history(slot: _Slot) -> dict[str, np.ndarray]:
+    return {k: np.stack(v) for k, v in slot.history.items()}  # the lists hold exactly `keep` rows
+
+
+def setpoints_per_step(control_hz: float | None, dt: float) -> int | None:
+    """Setpoints per control step of period dt at control_hz (None: none). Raises InputError unless control_hz
+    is a whole multiple of the control rate."""
+    if control_hz is None:
+        return None
+    per_step = round(control_hz * dt)
+    if per_step < 1 or abs(control_hz * dt - per_step) > 1e-6:
+        raise InputError(f"--control-hz: {control_hz} Hz is not a whole multiple of the control rate {1 / dt:g} Hz")
+    return per_step
 
 
 def rollout(agent: Agent, cfg: RolloutConfig, *, progress: bool = True, make_env: Callable | None = None,
@@ -103,12 +118,7 @@ def rollout(agent: Agent, cfg: RolloutConfig, *, progress: bool = True, make_env
         raise InputError(f"--t-act: must be in [1, t_pred = {policy_cfg.t_pred}], got {t_act}")
     if abs(spec.dt - view.dt) > 1e-9:
         raise InputError(f"the run was trained at dt = {spec.dt} s but task {cfg.task} steps at {view.dt} s")
-    per_step = None
-    if cfg.control_hz is not None:
-        per_step = round(cfg.control_hz * view.dt)
-        if per_step < 1 or abs(cfg.control_hz * view.dt - per_step) > 1e-6:
-            raise InputError(f"--control-hz: {cfg.control_hz} Hz is not a whole multiple of the control rate "
-                             f"{1 / view.dt:g} Hz")
+    per_step = setpoints_per_step(cfg.control_hz, view.dt)
     keep = agent.t_obs + 1  # one more row than observed: the action velocity of the previous step
     generator = torch.Generator(device=agent.device).manual_seed(cfg.seed)
     render = cfg.videos > 0
@@ -175,7 +185,7 @@ def rollout(agent: Agent, cfg: RolloutConfig, *, progress: bool = True, make_env
             if not active:
                 start_episodes()
                 continue
-            histories = [_history(s, keep) for s in active]
+            histories = [_history(s) for s in active]
             if per_step is None:
                 chunks, paths = agent.act_batch(histories, generator=generator), None
             else:
@@ -214,7 +224,6 @@ def _record(slot: _Slot, out: list, actions: np.ndarray, paths: np.ndarray | Non
         for key, value in row.items():
             ep.rows.setdefault(key, []).append(np.asarray(value))
         ep.infos.append(info)
-        ep.steps += 1
         if paths is not None:
             ep.stream.append(np.clip(paths[j], view.low, view.high))
         if frame is not None:
