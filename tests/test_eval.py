@@ -198,7 +198,8 @@ def test_bad_eval_inputs_exit_2_with_one_line(run: Path, tmp_path: Path, capsys:
              ["eval", str(run), "--task", "btm", "--episodes", "0"],
              ["eval", str(run), "--task", "oa"],  # trained at 10 Hz, the task steps at 30 Hz
              ["report", str(tmp_path / "none")],
-             ["eval-demos", str(OA), "--task", "btm"]]  # the OA demonstrations lack BTM's keys
+             ["eval-demos", str(OA), "--task", "btm"],  # the OA demonstrations lack BTM's keys
+             ["eval-demos", str(OA), "--task", "oa", "--control-hz", "100"]]  # not a multiple of 30 Hz
     for argv in cases:
         capsys.readouterr()
         assert main(argv) == 2, argv

@@ -259,7 +259,7 @@ def evaluate_demos(data: str | Path, task: str, reference: str | Path | None = N
     """The metrics of every demonstration in `data` (all of them, no split), and each relative to the same
     metrics of `reference` (default: `data` itself, which gives ratios of 1)."""
     view = task_view(task)
-    per_step = None if control_hz is None else round(control_hz * view.dt)
+    per_step = setpoints_per_step(control_hz, view.dt)
 
     def measure(root: Path) -> tuple[dict, int]:
         demos = load_demos(Path(root), list(view.needs))
