@@ -1,0 +1,106 @@
+"""Why an obstacle-avoidance policy fails: three open-loop probes of trained runs against the 74 demonstrations.
+
+    python benchmarks/oa_diagnose.py RUN [RUN ...] [--checkpoint last] [--data ../shared/data/obstacle_avoidance]
+
+1. First chunk from the reset state: a histogram of the lateral (x) displacement at the chunk's end over 512
+   samples, beside the demonstrations' own first chunks (windows starting at steps 0-2). The humans' is bimodal
+   (left or right of the first obstacle); a policy that averages the modes puts its mass in between.
+2. The denoiser by noise level (MPD only): on demonstration windows, the MSE of D(target + sigma eps; sigma) to the
+   target, and its variance over eps. A denoiser that ignores its noisy input has the same MSE at every sigma
+   and no variance (a deterministic policy); one that ignores the observation is poor at large sigma.
+3. The approach to the first obstacle: at each demonstration's step where y first exceeds -0.19 m, 32 sampled
+   chunks' lateral displacement against the demonstration's. The humans have decided by then (no demonstration
+   is within 2 cm of the obstacle's x), so a policy that reads its state should agree in sign and correlate.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import mpdiff
+from mpdiff.data.windows import features
+from mpdiff.envs.oa import START
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "obstacle_avoidance"
+BINS = np.linspace(-0.12, 0.12, 13)  # m, 2 cm wide
+
+
+def load_demo(folder: Path) -> dict[str, np.ndarray]:
+    return {k: np.load(folder / f"{k}.npz")["arr_0"].astype(np.float64) for k in ("action", "agent_pos")}
+
+
+def first_chunks(agent: mpdiff.Agent, demos: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    rows = agent.t_obs + 1
+    history = {"agent_pos": np.repeat(START[None], rows, 0), "action": np.repeat(START[None], rows, 0)}
+    chunks = agent.act_batch([history] * 512, generator=torch.Generator().manual_seed(0))
+    human = [d["action"][s + 13, 0] - d["action"][s + 1, 0] for d in demos for s in range(3)]
+    return np.histogram(chunks[:, -1, 0] - START[0], BINS)[0], np.histogram(human, BINS)[0]
+
+
+@torch.no_grad()
+def denoiser_by_sigma(agent: mpdiff.Agent, demos: list[dict]) -> list[tuple[float, float, float]]:
+    policy, t_obs, t_pred = agent.policy, agent.t_obs, agent.policy.config.t_pred
+    obs, target, pos, vel = [], [], [], []
+    for demo in demos[:20]:
+        o, a, av = features(demo, agent.spec, agent.normalizer)
+        for s in range(0, len(a) - (t_obs + t_pred - 1), 5):
+            obs.append(o[s:s + t_obs])
+            target.append(a[s + t_obs - 1:s + t_obs - 1 + t_pred])
+            pos.append(a[s + t_obs - 2])
+            vel.append(av[s + t_obs - 2])
+    obs, target, pos, vel = (torch.tensor(np.stack(x), dtype=torch.float32) for x in (obs, target, pos, vel))
+    generator, state, out = torch.Generator().manual_seed(0), policy.encoder(obs), []
+    for sigma in (0.05, 0.2, 0.7, 2.0, 10.0):
+        s = torch.full((len(target),), sigma)
+        draws = torch.stack([policy.denoise(target + sigma * torch.randn(target.shape, generator=generator), s,
+                                            state, pos, vel)[0] for _ in range(8)])
+        out.append((sigma, ((draws - target) ** 2).mean().item(), draws.var(0).mean().item()))
+    return out
+
+
+def approach(agent: mpdiff.Agent, demos: list[dict]) -> dict[str, float]:
+    human, policy, spread, agree = [], [], [], []
+    rows = agent.t_obs + 1
+    for demo in demos:
+        a, p = demo["action"], demo["agent_pos"]
+        s = int(np.argmax(p[:, 1] > -0.19)) - agent.t_obs  # the window's last row is the approach step
+        history = {"agent_pos": p[s:s + rows], "action": a[s:s + rows]}
+        chunks = agent.act_batch([history] * 32, generator=torch.Generator().manual_seed(0))
+        now = s + rows - 1
+        lateral = chunks[:, -1, 0] - a[now - 1, 0]
+        human.append(a[now + 11, 0] - a[now - 1, 0])
+        policy.append(lateral.mean())
+        spread.append(lateral.std())
+        agree.append(np.mean(np.sign(lateral) == np.sign(human[-1])))
+    return {"correlation": float(np.corrcoef(human, policy)[0, 1]), "same_side": float(np.mean(agree)),
+            "sample_std_m": float(np.mean(spread)), "human_mean_abs_m": float(np.mean(np.abs(human)))}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", nargs="+", type=Path)
+    parser.add_argument("--checkpoint", default="last")
+    parser.add_argument("--data", type=Path, default=DATA)
+    args = parser.parse_args()
+    demos = [load_demo(f) for f in sorted(p for p in args.data.iterdir() if p.is_dir())]
+    for run in args.runs:
+        agent = mpdiff.load(run, args.checkpoint)
+        print(f"== {run} ({agent.policy.config.__class__.__name__}, step {agent.step})")
+        ours, human = first_chunks(agent, demos)
+        print(f"  first chunk, lateral displacement histogram ({BINS[0]:+.2f} .. {BINS[-1]:+.2f} m, 2 cm bins)")
+        print(f"    policy: {ours.tolist()}\n    humans: {human.tolist()}")
+        if hasattr(agent.policy, "prodmp"):
+            for sigma, mse, var in denoiser_by_sigma(agent, demos):
+                print(f"  denoiser at sigma {sigma:5.2f}: MSE to target {mse:.4f}, variance over noise {var:.5f}")
+        a = approach(agent, demos)
+        print(f"  approach to the first obstacle: correlation with the humans {a['correlation']:.2f}, same side "
+              f"{a['same_side']:.2f}, sample std {a['sample_std_m'] * 100:.1f} cm "
+              f"(humans move {a['human_mean_abs_m'] * 100:.1f} cm sideways)")
+
+
+if __name__ == "__main__":
+    main()
