@@ -22,15 +22,12 @@ import numpy as np
 import torch
 
 import mpdiff
+from mpdiff.data.demos import load_demos
 from mpdiff.data.windows import features
 from mpdiff.envs.oa import START
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "obstacle_avoidance"
 BINS = np.linspace(-0.12, 0.12, 13)  # m, 2 cm wide
-
-
-def load_demo(folder: Path) -> dict[str, np.ndarray]:
-    return {k: np.load(folder / f"{k}.npz")["arr_0"].astype(np.float64) for k in ("action", "agent_pos")}
 
 
 def first_chunks(agent: mpdiff.Agent, demos: list[dict]) -> tuple[np.ndarray, np.ndarray]:
@@ -86,7 +83,8 @@ def main() -> None:
     parser.add_argument("--checkpoint", default="last")
     parser.add_argument("--data", type=Path, default=DATA)
     args = parser.parse_args()
-    demos = [load_demo(f) for f in sorted(p for p in args.data.iterdir() if p.is_dir())]
+    demos = [{k: v.astype(np.float64) for k, v in d.arrays.items()}
+             for d in load_demos(args.data, ["action", "agent_pos"])]
     for run in args.runs:
         agent = mpdiff.load(run, args.checkpoint)
         print(f"== {run} ({agent.policy.config.__class__.__name__}, step {agent.step})")
