@@ -22,48 +22,45 @@ import numpy as np
 import torch
 
 import mpdiff
-from mpdiff.data.demos import load_demos
-from mpdiff.data.windows import features
+from mpdiff.data.demos import Demo, load_demos
+from mpdiff.data.windows import make_windows
 from mpdiff.envs.oa import START
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "obstacle_avoidance"
 BINS = np.linspace(-0.12, 0.12, 13)  # m, 2 cm wide
 
 
-def first_chunks(agent: mpdiff.Agent, demos: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+def first_chunks(agent: mpdiff.Agent, demos: list[Demo]) -> tuple[np.ndarray, np.ndarray]:
     rows = agent.t_obs + 1
     history = {"agent_pos": np.repeat(START[None], rows, 0), "action": np.repeat(START[None], rows, 0)}
     chunks = agent.act_batch([history] * 512, generator=torch.Generator().manual_seed(0))
-    human = [d["action"][s + 13, 0] - d["action"][s + 1, 0] for d in demos for s in range(3)]
+    human = [d.arrays["action"][s + 13, 0] - d.arrays["action"][s + 1, 0] for d in demos for s in range(3)]
     return np.histogram(chunks[:, -1, 0] - START[0], BINS)[0], np.histogram(human, BINS)[0]
 
 
 @torch.no_grad()
-def denoiser_by_sigma(agent: mpdiff.Agent, demos: list[dict]) -> list[tuple[float, float, float]]:
-    policy, t_obs, t_pred = agent.policy, agent.t_obs, agent.policy.config.t_pred
-    obs, target, pos, vel = [], [], [], []
-    for demo in demos[:20]:
-        o, a, av = features(demo, agent.spec, agent.normalizer)
-        for s in range(0, len(a) - (t_obs + t_pred - 1), 5):
-            obs.append(o[s:s + t_obs])
-            target.append(a[s + t_obs - 1:s + t_obs - 1 + t_pred])
-            pos.append(a[s + t_obs - 2])
-            vel.append(av[s + t_obs - 2])
-    obs, target, pos, vel = (torch.tensor(np.stack(x), dtype=torch.float32) for x in (obs, target, pos, vel))
-    generator, state, out = torch.Generator().manual_seed(0), policy.encoder(obs), []
+def denoiser_by_sigma(agent: mpdiff.Agent, demos: list[Demo]) -> list[tuple[float, float, float]]:
+    policy, c = agent.policy, agent.policy.config
+    batches = []
+    for demo in demos[:20]:  # every 5th training window of each of the first 20 demonstrations
+        windows = make_windows([demo], agent.spec, agent.normalizer, c.t_obs, c.t_pred)
+        batches.append(windows.batch(torch.arange(0, len(windows) - 1, 5)))
+    batch = {k: torch.cat([b[k] for b in batches]) for k in batches[0]}
+    target = batch["action"][:, -c.t_pred:]
+    generator, state, out = torch.Generator().manual_seed(0), policy.encoder(batch["obs"]), []
     for sigma in (0.05, 0.2, 0.7, 2.0, 10.0):
         s = torch.full((len(target),), sigma)
         draws = torch.stack([policy.denoise(target + sigma * torch.randn(target.shape, generator=generator), s,
-                                            state, pos, vel)[0] for _ in range(8)])
+                                            state, batch["init_pos"], batch["init_vel"])[0] for _ in range(8)])
         out.append((sigma, ((draws - target) ** 2).mean().item(), draws.var(0).mean().item()))
     return out
 
 
-def approach(agent: mpdiff.Agent, demos: list[dict]) -> dict[str, float]:
+def approach(agent: mpdiff.Agent, demos: list[Demo]) -> dict[str, float]:
     human, policy, spread, agree = [], [], [], []
     rows = agent.t_obs + 1
     for demo in demos:
-        a, p = demo["action"], demo["agent_pos"]
+        a, p = (demo.arrays[k].astype(np.float64) for k in ("action", "agent_pos"))
         s = int(np.argmax(p[:, 1] > -0.19)) - agent.t_obs  # the window's last row is the approach step
         history = {"agent_pos": p[s:s + rows], "action": a[s:s + rows]}
         chunks = agent.act_batch([history] * 32, generator=torch.Generator().manual_seed(0))
@@ -83,8 +80,7 @@ def main() -> None:
     parser.add_argument("--checkpoint", default="last")
     parser.add_argument("--data", type=Path, default=DATA)
     args = parser.parse_args()
-    demos = [{k: v.astype(np.float64) for k, v in d.arrays.items()}
-             for d in load_demos(args.data, ["action", "agent_pos"])]
+    demos = load_demos(args.data, ["action", "agent_pos"])
     for run in args.runs:
         agent = mpdiff.load(run, args.checkpoint)
         print(f"== {run} ({agent.policy.config.__class__.__name__}, step {agent.step})")

@@ -158,7 +158,8 @@ def _build_parser() -> argparse.ArgumentParser:
     ed.add_argument("--t-act", type=_positive_int, default=None, metavar="N",
                     help="also measure the velocity jump every N steps (to compare with rollouts' chunk joins)")
     ed.add_argument("--control-hz", type=float, default=None, metavar="HZ",
-                    help="also measure the linearly interpolated stream at HZ (hr_* metrics)")
+                    help="also measure the linearly interpolated stream at HZ, a whole multiple of the task's control"
+                         " rate (hr_* metrics)")
     ed.add_argument("--out", default=None, metavar="FILE.json", help="also write the result as JSON")
 
     rep = sub.add_parser(
