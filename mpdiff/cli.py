@@ -69,7 +69,7 @@ def _build_parser() -> argparse.ArgumentParser:
                     " run directory: config.json, normalizer.json, metrics.jsonl, loss.png, checkpoints/{last,best}."
                     " Any further --section.key=value overrides a config field: train.* the loop (e.g."
                     " --train.val_every=200), data.* the dataset description, everything else the policy"
-                    " (e.g. --optim.lr=3e-4, --net.d_model=128, --diffusion.num_steps=5).",
+                    " (e.g. --t_pred=24, --optim.lr=3e-4, --net.d_model=128, --diffusion.num_steps=5).",
         epilog="examples:\n  mpdiff train --data ../shared/data/obstacle_avoidance --task oa --policy mpd --preset tiny"
                " --steps 200 --out runs/oa-mpd\n  mpdiff train --resume runs/oa-mpd")
     tr.add_argument("--data", metavar="DIR", help="folder of demonstration folders")
@@ -198,8 +198,9 @@ def _split_overrides(extra: list[str]) -> dict:
 
     overrides = {}
     for text in extra:
-        if not text.startswith("--") or "." not in text.split("=", 1)[0]:
-            raise InputError(f"unrecognized argument {text!r} (config overrides look like --section.key=value)")
+        if not text.startswith("--") or "=" not in text:
+            raise InputError(f"unrecognized argument {text!r} (config overrides look like --key=value or "
+                             "--section.key=value)")
         key, value = parse_override(text)
         overrides[key] = value
     return overrides

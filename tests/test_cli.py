@@ -45,3 +45,18 @@ def test_latency_writes_a_table_and_json(tmp_path, capsys) -> None:
     assert [r["what"] for r in data["rows"]][-1] == "mpd predict"
     assert all(r["median_ms"] > 0 and r["p95_ms"] >= r["median_ms"] for r in data["rows"])
     assert data["machine"]["cores"] >= 1
+
+
+def test_train_overrides_top_level_policy_fields(tmp_path, capsys) -> None:
+    from paths import OA
+
+    base = ["train", "--data", str(OA), "--task", "oa", "--policy", "mpd", "--preset", "tiny", "--steps", "2",
+            "--no-progress", "--device", "cpu"]
+    assert main([*base, "--t_pred=8", "--t_act=4", "--out", str(tmp_path / "run")]) == 0
+    policy = json.loads((tmp_path / "run" / "config.json").read_text())["policy"]
+    assert (policy["t_pred"], policy["t_act"]) == (8, 4)
+    capsys.readouterr()
+    assert main([*base, "--t_bogus=3", "--out", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "t_bogus: unknown option" in err[0]
+    assert main([*base, "--t_pred", "--out", str(tmp_path / "bad")]) == 2  # no value
