@@ -1,4 +1,4 @@
-"""Why an obstacle-avoidance policy fails: three open-loop probes of trained runs against the 74 demonstrations.
+"""Why an obstacle-avoidance policy fails: four open-loop probes of trained runs against the 74 demonstrations.
 
     python benchmarks/oa_diagnose.py RUN [RUN ...] [--checkpoint last] [--data ../shared/data/obstacle_avoidance]
 
@@ -11,6 +11,10 @@
 3. The approach to the first obstacle: at each demonstration's step where y first exceeds -0.19 m, 32 sampled
    chunks' lateral displacement against the demonstration's. The humans have decided by then (no demonstration
    is within 2 cm of the obstacle's x), so a policy that reads its state should agree in sign and correlate.
+4. Sampled chunks that would collide: from every 6th state of every demonstration below y = 0.3 m, 8 sampled
+   chunks each; the share whose commanded points come within r + EEF_RADIUS of an obstacle's centre. The humans'
+   own next 12 actions never do. A policy re-plans about five times an episode, so this share must be a few
+   per cent for a high success rate; a policy that averages two ways around an obstacle goes through it.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ import torch
 import mpdiff
 from mpdiff.data.demos import Demo, load_demos
 from mpdiff.data.windows import make_windows
-from mpdiff.envs.oa import START
+from mpdiff.envs.oa import EEF_RADIUS, OBSTACLES, START
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "obstacle_avoidance"
 BINS = np.linspace(-0.12, 0.12, 13)  # m, 2 cm wide
@@ -74,6 +78,29 @@ def approach(agent: mpdiff.Agent, demos: list[Demo]) -> dict[str, float]:
             "sample_std_m": float(np.mean(spread)), "human_mean_abs_m": float(np.mean(np.abs(human)))}
 
 
+def chunk_hits(chunks: np.ndarray) -> np.ndarray:
+    """(K, T, 2) commanded points (m) -> (K,) whether any comes within r + EEF_RADIUS of an obstacle's centre."""
+    obstacles = np.array(list(OBSTACLES.values()))  # (n, 3): x, y, r
+    gap = np.linalg.norm(chunks[:, :, None] - obstacles[:, :2], axis=-1) - obstacles[:, 2] - EEF_RADIUS
+    return gap.min(axis=(1, 2)) < 0
+
+
+def collisions(agent: mpdiff.Agent, demos: list[Demo], draws: int = 8) -> tuple[float, float, int]:
+    """Share of sampled chunks that would collide, the humans' share, and the number of states."""
+    histories, human = [], []
+    for demo in demos:
+        a, p = (demo.arrays[k].astype(np.float64) for k in ("action", "agent_pos"))
+        for now in range(agent.t_obs + 1, len(a) - 12, 6):
+            if p[now, 1] > 0.3:
+                break
+            histories.append({"agent_pos": p[now - agent.t_obs:now + 1], "action": a[now - agent.t_obs:now + 1]})
+            human.append(a[now:now + 12])
+    generator = torch.Generator().manual_seed(0)
+    chunks = np.concatenate([agent.act_batch(histories[i:i + 256], generator=generator)
+                             for _ in range(draws) for i in range(0, len(histories), 256)])
+    return float(chunk_hits(chunks).mean()), float(chunk_hits(np.stack(human)).mean()), len(histories)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+", type=Path)
@@ -94,6 +121,8 @@ def main() -> None:
         print(f"  approach to the first obstacle: correlation with the humans {a['correlation']:.2f}, same side "
               f"{a['same_side']:.2f}, sample std {a['sample_std_m'] * 100:.1f} cm "
               f"(humans move {a['human_mean_abs_m'] * 100:.1f} cm sideways)")
+        share, human_share, states = collisions(agent, demos)
+        print(f"  sampled chunks that would collide: {share:.1%} (humans' {human_share:.1%}; {states} states x 8)")
 
 
 if __name__ == "__main__":

@@ -106,7 +106,9 @@ def resolve_config(data: str, policy_name: str, preset: str = "cpu", task: str |
     obs_dim = sum(int(demos[0].arrays[spec.velocities.get(k, k)][0].size)
                   for k in spec.obs_keys)
     action_dim = int(demos[0].arrays[spec.action_key][0].size)
-    policy_over = merge(task_presets.get("policy", {}).get(policy_name, {}), over)
+    policy_over = merge(task_presets.get("policy", {}).get(policy_name, {}),
+                        task_presets.get("policy_by_profile", {}).get(preset, {}).get(policy_name, {}))
+    policy_over = merge(policy_over, over)
     policy_over["dt"] = spec.dt
     cfg = policy_config(policy_name, obs_dim, action_dim, preset, _dotted(policy_over))
     run = RunConfig(data=str(data), policy_name=policy_name, preset=preset, task=task, num_demos=num_demos,

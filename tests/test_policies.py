@@ -10,6 +10,9 @@ from mpdiff.nets.transformer import batched_conditions
 from mpdiff.policies.base import dense_times, interpolate_linear
 
 POLICIES = ["mpd", "beso", "dp_t", "dp_c"]
+# Test variants: name -> (policy, overrides). mpd_mlp is MPD with the FiLM-MLP backbone that also sees its start.
+VARIANTS = {name: (name, {}) for name in POLICIES}
+VARIANTS["mpd_mlp"] = ("mpd", {"backbone": "mlp", "condition_on_init": True})
 AMPLITUDE = 0.6  # lateral offset of the two ways around the obstacle, normalised units
 
 
@@ -60,14 +63,15 @@ def train(policy: mpdiff.policies.base.Policy, steps: int, seed: int = 0) -> lis
 def trained() -> dict:
     torch.manual_seed(0)
     out = {}
-    for name in POLICIES:
-        policy = mpdiff.make_policy(name, obs_dim=2, action_dim=2, preset="tiny", overrides={"t_obs": 2})
+    for name, (policy_name, overrides) in VARIANTS.items():
+        policy = mpdiff.make_policy(policy_name, obs_dim=2, action_dim=2, preset="tiny",
+                                    overrides={"t_obs": 2, **overrides})
         # The U-Net learns this task faster per step (and each step costs more on a CPU).
         out[name] = (policy, train(policy, steps=400 if name == "dp_c" else 1000))
     return out
 
 
-@pytest.mark.parametrize("name", POLICIES)
+@pytest.mark.parametrize("name", VARIANTS)
 def test_learns_both_modes(trained: dict, name: str) -> None:
     policy, losses = trained[name]
     c = policy.config
@@ -92,7 +96,7 @@ def test_learns_both_modes(trained: dict, name: str) -> None:
     assert through < 0.3, f"{name}: {through:.0%} of samples run into the obstacle instead of passing it"
 
 
-@pytest.mark.parametrize("name", POLICIES)
+@pytest.mark.parametrize("name", VARIANTS)
 def test_predict_is_fixed_by_generator_and_dense_output_matches(trained: dict, name: str) -> None:
     policy, _ = trained[name]
     c = policy.config
@@ -109,8 +113,9 @@ def test_predict_is_fixed_by_generator_and_dense_output_matches(trained: dict, n
     torch.testing.assert_close(dense[:, 9::10], a, rtol=1e-5, atol=1e-5)
 
 
-def test_mpd_chunks_start_at_the_initial_state(trained: dict) -> None:
-    policy, _ = trained["mpd"]
+@pytest.mark.parametrize("name", ["mpd", "mpd_mlp"])
+def test_mpd_chunks_start_at_the_initial_state(trained: dict, name: str) -> None:
+    policy, _ = trained[name]
     c = policy.config
     batch = bimodal_batch(8, c.t_obs, c.t_pred, c.dt, torch.Generator().manual_seed(4))
     init_pos = batch["init_pos"] + torch.randn(8, 2) * 0.3
@@ -198,3 +203,36 @@ def test_conditions_computed_for_all_levels_at_once_give_the_same_network_output
     for i, level in enumerate(levels):
         plain = policy.net(x, level.expand(5), obs)
         torch.testing.assert_close(policy.net(x, None, None, cond=batched[i]), plain, rtol=1e-5, atol=1e-6)
+
+
+def test_mpd_condition_on_init_lets_the_network_see_the_start() -> None:
+    # Without condition_on_init the ProDMP parameters depend on the observation and noise only; with it, on the
+    # start (init_pos, init_vel) too.
+    obs, x, sigma = torch.randn(4, 3, 2), torch.randn(4, 12, 2), torch.full((4,), 0.3)
+    pos, vel = torch.randn(4, 2), torch.randn(4, 2)
+    for backbone in ("transformer", "mlp"):
+        for on in (False, True):
+            torch.manual_seed(0)
+            policy = mpdiff.make_policy("mpd", obs_dim=2, action_dim=2, preset="tiny",
+                                        overrides={"backbone": backbone, "condition_on_init": on}).eval()
+            _, params = policy.denoise(x, sigma, obs, pos, vel)
+            _, moved = policy.denoise(x, sigma, obs, pos + 0.1, vel - 0.5)
+            assert torch.equal(params, moved) != on, (backbone, on)
+
+
+@pytest.mark.parametrize("backbone", ["transformer", "mlp"])
+def test_mpd_conditions_per_level_give_the_same_chunks(backbone: str) -> None:
+    # predict() precomputes the network's condition for every level; the denoiser without it must agree.
+    policy = mpdiff.make_policy("mpd", obs_dim=2, action_dim=2, preset="tiny",
+                                overrides={"backbone": backbone, "condition_on_init": True}).eval()
+    obs, pos, vel = torch.randn(3, 3, 2), torch.randn(3, 2), torch.randn(3, 2)
+    chunk = policy.predict(obs, pos, vel, generator=torch.Generator().manual_seed(0))
+    d = policy.config.diffusion
+    x = torch.randn((3, 12, 2), generator=torch.Generator().manual_seed(0)) * d.sigma_max
+    sigmas = d.sigmas()
+    with torch.no_grad():
+        for i in range(len(sigmas) - 1):  # Euler, as the sampler
+            s = sigmas[i].item()
+            den, _ = policy.denoise(x, torch.full((3,), s), obs, pos, vel)
+            x = x + (x - den) / s * (sigmas[i + 1].item() - s)
+    torch.testing.assert_close(chunk, x, rtol=1e-4, atol=1e-5)

@@ -17,6 +17,7 @@ from torch import Tensor
 
 from mpdiff.diffusion.karras import append_dims, get_sampler, get_sigmas, rand_log_logistic, trajectory_scalings
 from mpdiff.nets.encoders import StateTokens
+from mpdiff.nets.mlp import FiLMMLP, MLPConfig
 from mpdiff.nets.transformer import CausalTransformer, Cond, TransformerConfig
 from mpdiff.policies.base import Policy, PolicyConfig, conditions_by_level
 from mpdiff.prodmp import ProDMP
@@ -72,10 +73,15 @@ class MPDConfig(PolicyConfig):
 
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     prodmp: ProDMPConfig = field(default_factory=ProDMPConfig)
+    backbone: str = "transformer"  # transformer (the paper's) | mlp (FiLM residual MLP over the whole chunk)
     net: TransformerConfig = field(default_factory=TransformerConfig)
+    mlp: MLPConfig = field(default_factory=MLPConfig)
+    condition_on_init: bool = False  # also give the network init_pos and init_vel * dt (the ProDMP's start)
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.backbone not in ("transformer", "mlp"):
+            raise ValueError(f"backbone must be 'transformer' or 'mlp', got {self.backbone!r}")
         if self.predict_past:
             raise ValueError("predict_past is not supported by mpd: the ProDMP starts at the previous action")
 
@@ -95,8 +101,13 @@ class MPDPolicy(Policy):
             goal_scale=p.goal_scale, num_basis_outside=p.num_basis_outside, auto_scale_basis=p.auto_scale_basis,
         )
         self.encoder = StateTokens(c.obs_dim, c.t_obs)
-        self.net = CausalTransformer(c.net, c.action_dim, self.encoder.out_dim, c.t_obs, c.t_pred,
-                                     self.prodmp.num_params, readout="last")
+        cond_dim = self.encoder.out_dim + (2 * c.action_dim if c.condition_on_init else 0)
+        if c.backbone == "mlp":
+            self.net: CausalTransformer | FiLMMLP = FiLMMLP(c.mlp, c.action_dim, cond_dim, c.t_obs, c.t_pred,
+                                                            self.prodmp.num_params)
+        else:
+            self.net = CausalTransformer(c.net, c.action_dim, cond_dim, c.t_obs, c.t_pred, self.prodmp.num_params,
+                                         readout="last")
 
     def denoise(self, x: Tensor, sigma: Tensor, state: Tensor, init_pos: Tensor, init_vel: Tensor,
                 cond: Cond | None = None) -> tuple[Tensor, Tensor]:
@@ -105,8 +116,17 @@ class MPDPolicy(Policy):
 
         Returns the denoised chunk (B, t_pred, D) and the ProDMP parameters (B, P)."""
         _, _, c_in, c_noise = trajectory_scalings(sigma, self.config.diffusion.sigma_data)
+        state = self._state(state, init_pos, init_vel)
         params = self.net(append_dims(c_in, x.dim()) * x, c_noise, state, cond=cond)
         return self.prodmp.decode(params, init_pos, init_vel), params
+
+    def _state(self, state: Tensor, init_pos: Tensor, init_vel: Tensor) -> Tensor:
+        """The network's condition tokens (B, t_obs, O'): the encoded observations, with condition_on_init also
+        the ProDMP's start (init_pos, init_vel dt) on every token."""
+        if not self.config.condition_on_init:
+            return state
+        start = torch.cat([init_pos, init_vel * self.config.dt], dim=-1)[:, None].expand(-1, state.shape[1], -1)
+        return torch.cat([state, start], dim=-1)
 
     def _loss(self, batch: dict[str, Tensor], generator: torch.Generator | None) -> Tensor:
         d, c = self.config.diffusion, self.config
@@ -123,7 +143,8 @@ class MPDPolicy(Policy):
         state = self.encoder(obs)
         sigmas = d.sigmas()
         levels = sigmas[:-1].to(obs.dtype)
-        conds = conditions_by_level(self.net, levels, trajectory_scalings(levels, d.sigma_data)[3], state)
+        conds = conditions_by_level(self.net, levels, trajectory_scalings(levels, d.sigma_data)[3],
+                                    self._state(state, init_pos, init_vel))
         final_params = None
 
         def denoise(x: Tensor, sigma: Tensor) -> Tensor:

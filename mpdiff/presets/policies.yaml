@@ -17,6 +17,7 @@ mpd:
     optim: {batch_size: 64}
   tiny:
     net: {n_layers: 2, d_model: 64, n_heads: 4, dropout_attn: 0.0}
+    mlp: {width: 128, n_blocks: 2, cond_dim: 64}
     prodmp: {auto_scale_basis: true}
     optim: {batch_size: 64, warmup_steps: 20, lr: 0.001}
 beso:

@@ -1,6 +1,24 @@
-# Per-task refinements: `policy` overrides per policy name (applied to every profile), `train` per profile.
+# Per-task refinements: `policy` overrides per policy name (applied to every profile), `policy_by_profile` per
+# profile and policy name (applied after `policy`), `train` per profile (fields of TrainConfig).
+#
 # oa: N 12 ProDMP basis functions at dt 1/30 s, as the authors' obstacle-avoidance config (reference-mpd.md §1.9).
+#     cpu MPD (issue #6 notes, README "Obstacle avoidance"): with the authors' transformer and noise levels it
+#     succeeded 0/48 after 5000 steps and collapsed to one mode after 20000. Given the ProDMP's start, the
+#     demonstrated chunks vary by about 0.1 normalised units, so:
+#     - noise levels for that scale: sigma in [0.01, 2], training density median 0.14 (loc -2, scale 1), 5 steps;
+#     - the FiLM-MLP backbone, which also sees the ProDMP's start (init_pos, init_vel): it fits this data faster
+#       per step and per second than the cpu transformer;
+#     - lr 1e-3 and 20000 steps (every policy trains the same number of steps on a task and profile).
 oa:
   policy:
     mpd:
       prodmp: {num_basis: 12}
+  policy_by_profile:
+    cpu:
+      mpd:
+        backbone: mlp
+        condition_on_init: true
+        diffusion: {sigma_min: 0.01, sigma_max: 2.0, loc: -2.0, scale: 1.0, num_steps: 5}
+        optim: {lr: 0.001}
+  train:
+    cpu: {steps: 20000}
