@@ -5,6 +5,10 @@ transformer outputs ProDMP parameters, and every denoised estimate is a ProDMP t
 at the previous commanded action with its velocity. Training regresses the decoded trajectory onto the
 demonstrated chunk (plain MSE); sampling follows the probability-flow ODE from sigma_max, and the final
 chunk is the ProDMP of the last denoiser call, so it can be re-decoded at any rate.
+
+F is the paper's causal transformer (`backbone: transformer`) or a FiLM residual MLP over the flattened chunk
+(`backbone: mlp`, nets/mlp.py). With `condition_on_init` F also sees the ProDMP's start (init_pos, init_vel dt),
+which the authors' network does not (reference-mpd.md §2.1): only the decode uses it there.
 """
 
 from __future__ import annotations
