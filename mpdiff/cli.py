@@ -78,7 +78,9 @@ def _build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--policy", default="mpd", choices=POLICY_NAMES, metavar="NAME",
                     help=f"one of {', '.join(POLICY_NAMES)}")
     tr.add_argument("--preset", default="cpu", choices=PRESET_NAMES, metavar="PRESET",
-                    help="model and budget profile: paper (the paper's, for a GPU), cpu (2 cores), tiny (tests)")
+                    help="model and budget profile: paper (the paper's, for a GPU), cpu (2 cores), tiny (tests); "
+                         "a task may refine it (presets/tasks.yaml: with --task oa, cpu MPD uses its own recipe "
+                         "and every cpu policy trains 20000 steps)")
     tr.add_argument("--steps", type=_positive_int, default=None, metavar="N",
                     help="optimiser steps (default: the profile's)")
     tr.add_argument("--num-demos", type=_positive_int, default=None, metavar="K",
