@@ -120,7 +120,8 @@ class MPDPolicy(Policy):
 
         Returns the denoised chunk (B, t_pred, D) and the ProDMP parameters (B, P)."""
         _, _, c_in, c_noise = trajectory_scalings(sigma, self.config.diffusion.sigma_data)
-        state = self._state(state, init_pos, init_vel)
+        if cond is None:  # the precomputed condition already holds the state
+            state = self._state(state, init_pos, init_vel)
         params = self.net(append_dims(c_in, x.dim()) * x, c_noise, state, cond=cond)
         return self.prodmp.decode(params, init_pos, init_vel), params
 
