@@ -32,6 +32,7 @@ from mpdiff.envs.oa import EEF_RADIUS, OBSTACLES, START
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "obstacle_avoidance"
 BINS = np.linspace(-0.12, 0.12, 13)  # m, 2 cm wide
+DRAWS = 8  # sampled chunks per state in the collision probe
 
 
 def first_chunks(agent: mpdiff.Agent, demos: list[Demo]) -> tuple[np.ndarray, np.ndarray]:
@@ -85,16 +86,16 @@ def chunk_hits(chunks: np.ndarray) -> np.ndarray:
     return gap.min(axis=(1, 2)) < 0
 
 
-def collisions(agent: mpdiff.Agent, demos: list[Demo], draws: int = 8) -> tuple[float, float, int]:
+def collisions(agent: mpdiff.Agent, demos: list[Demo], draws: int = DRAWS) -> tuple[float, float, int]:
     """Share of sampled chunks that would collide, the humans' share, and the number of states."""
-    histories, human = [], []
+    histories, human, t_pred = [], [], agent.policy.config.t_pred
     for demo in demos:
         a, p = (demo.arrays[k].astype(np.float64) for k in ("action", "agent_pos"))
-        for now in range(agent.t_obs + 1, len(a) - 12, 6):
+        for now in range(agent.t_obs + 1, len(a) - t_pred, 6):
             if p[now, 1] > 0.3:
                 break
             histories.append({"agent_pos": p[now - agent.t_obs:now + 1], "action": a[now - agent.t_obs:now + 1]})
-            human.append(a[now:now + 12])
+            human.append(a[now:now + t_pred])
     generator = torch.Generator().manual_seed(0)
     chunks = np.concatenate([agent.act_batch(histories[i:i + 256], generator=generator)
                              for _ in range(draws) for i in range(0, len(histories), 256)])
@@ -122,7 +123,8 @@ def main() -> None:
               f"{a['same_side']:.2f}, sample std {a['sample_std_m'] * 100:.1f} cm "
               f"(humans move {a['human_mean_abs_m'] * 100:.1f} cm sideways)")
         share, human_share, states = collisions(agent, demos)
-        print(f"  sampled chunks that would collide: {share:.1%} (humans' {human_share:.1%}; {states} states x 8)")
+        print(f"  sampled chunks that would collide: {share:.1%} (humans' {human_share:.1%}; "
+              f"{states} states x {DRAWS})")
 
 
 if __name__ == "__main__":
