@@ -67,6 +67,9 @@ def _build_parser() -> argparse.ArgumentParser:
         "train", formatter_class=_Formatter, help="train a policy on a folder of demonstrations",
         description="Train a policy on demonstrations (one folder per demonstration, one .npz per key) and write a"
                     " run directory: config.json, normalizer.json, metrics.jsonl, loss.png, checkpoints/{last,best}."
+                    " `best` has the lowest validation loss; with --task and train.eval_every > 0 (the oa cpu profile:"
+                    " every 1000 steps) it is instead the checkpoint with the most successes in train.eval_episodes"
+                    " closed-loop episodes, whose sampling noise is apart from mpdiff eval's."
                     " Any further --section.key=value overrides a config field: train.* the loop (e.g."
                     " --train.val_every=200), data.* the dataset description, everything else the policy"
                     " (e.g. --t_pred=24, --optim.lr=3e-4, --net.d_model=128, --diffusion.num_steps=5).",
@@ -230,13 +233,23 @@ def _cmd_train(args: argparse.Namespace, extra: list[str]) -> int:
         if (run_dir / "config.json").exists():
             raise InputError(f"--out: {run_dir} already holds a run; use --resume {run_dir} or another --out")
     print(json.dumps({"run_dir": str(run_dir), "device": str(device), **to_dict(cfg)}, indent=1), flush=True)
-    result = train(cfg, run_dir, demos=demos, resume=bool(args.resume), device=device,
+    hook = None
+    if cfg.task and cfg.train.eval_every:
+        from mpdiff.eval.select import rollout_hook
+
+        hook = rollout_hook(cfg.task, cfg.dataset, episodes=cfg.train.eval_episodes, workers=2, seed=cfg.train.seed)
+    result = train(cfg, run_dir, demos=demos, resume=bool(args.resume), device=device, eval_hook=hook,
                    progress=not args.no_progress)
     vals = [r for r in result["records"] if r.get("kind") == "val"]
     summary = f"trained {result['step']} steps -> {run_dir}"
     if vals:
         summary += f"; val loss {vals[-1]['loss']:.4g}, start/end deviation {vals[-1].get('start_dev', 0):.3g}" \
                    f"/{vals[-1].get('end_dev', 0):.3g} (normalised)"
+    evals = [r for r in result["records"] if r.get("kind") == "eval"]
+    if evals:
+        chosen = next((r for r in evals if r["step"] == result["best"]["step"]), evals[-1])
+        summary += f"; best = step {chosen['step']}, {chosen['successes']}/{chosen['episodes']} successes in the " \
+                   "selection rollouts"
     print(summary)
     return 0
 

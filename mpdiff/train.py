@@ -49,12 +49,13 @@ class TrainConfig:
     log_every: int = 50  # steps between training records in metrics.jsonl
     val_every: int = 1000  # steps between validations (0: never)
     checkpoint_every: int = 1000  # steps between checkpoints of `last` (and the end of training)
-    eval_every: int = 0  # steps between evaluations in the environment, when a hook is given (0: never)
+    eval_every: int = 0  # steps between closed-loop evaluations (runs with a task; 0: never); they choose `best`
+    eval_episodes: int = 48  # episodes per closed-loop evaluation
     grad_clip: float = 0.0  # max gradient norm (0: off, as the reference)
     deviation_windows: int = 256  # validation windows sampled for the start/end-point deviation
 
     def __post_init__(self) -> None:
-        for name in ("steps", "log_every"):
+        for name in ("steps", "log_every", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("val_every", "checkpoint_every", "eval_every", "deviation_windows"):
@@ -269,8 +270,9 @@ def train(cfg: RunConfig, run_dir: Path, *, demos: list | None = None, resume: b
           device: torch.device | None = None, eval_hook: EvalHook | None = None, progress: bool = True) -> dict:
     """Train `cfg` in `run_dir` (resuming from its last checkpoint with resume) and return the final records.
 
-    eval_hook(ema_policy, normalizer, step) -> metrics runs every train.eval_every steps; a "score" in its
-    result (higher is better) then chooses the best checkpoint instead of the validation loss."""
+    eval_hook(ema_policy, normalizer, step) -> metrics runs every train.eval_every steps (and at the end) on the
+    main process; its "score" (higher is better) then chooses the best checkpoint instead of the validation loss
+    (mpdiff.eval.select.rollout_hook: closed-loop success)."""
     run_dir = Path(run_dir)
     device = device or torch.device("cpu")
     tc = cfg.train
@@ -351,6 +353,7 @@ def train(cfg: RunConfig, run_dir: Path, *, demos: list | None = None, resume: b
     bar = tqdm(total=tc.steps, initial=step, desc=f"train {cfg.policy_name}", unit="step", dynamic_ncols=True,
                disable=not (progress and ddp.main), mininterval=0.5)
     window_loss, window_count, last_log = 0.0, 0, time.perf_counter()
+    by_eval = eval_hook is not None and tc.eval_every > 0  # closed-loop success chooses `best`, not val loss
     epoch, order, position = None, None, 0
     policy.train()
     while step < tc.steps:
@@ -387,9 +390,9 @@ def train(cfg: RunConfig, run_dir: Path, *, demos: list | None = None, resume: b
         if val_windows is not None and tc.val_every and (step % tc.val_every == 0 or step == tc.steps):
             val = validate(ema.module, val_windows, o.batch_size, tc.seed + 7, tc.deviation_windows)
             metrics.write({"step": step, "kind": "val", **val})
-            if eval_hook is None and -val["loss"] > best["score"]:
+            if not by_eval and -val["loss"] > best["score"]:
                 best, improved = {"score": -val["loss"], "step": step}, True
-        if eval_hook is not None and tc.eval_every and (step % tc.eval_every == 0 or step == tc.steps):
+        if by_eval and ddp.main and (step % tc.eval_every == 0 or step == tc.steps):
             result = eval_hook(ema.module, norm, step)
             metrics.write({"step": step, "kind": "eval", **result})
             if result.get("score", -math.inf) > best["score"]:

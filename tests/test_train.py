@@ -1,5 +1,6 @@
 """Training end to end on the authors' obstacle-avoidance demonstrations: the run directory, the agent in raw
-units, exact resume after SIGKILL, and data-parallel training with two processes."""
+units, exact resume after SIGKILL, data-parallel training with two processes, and choosing `best` by closed-loop
+success."""
 
 import json
 import os
@@ -16,7 +17,7 @@ from paths import OA
 
 import mpdiff
 from mpdiff.data.demos import load_demo
-from mpdiff.train import ema_decay, lr_factor
+from mpdiff.train import ema_decay, lr_factor, resolve_config, train
 
 TRAIN = [sys.executable, "-m", "mpdiff.cli", "train", "--data", str(OA), "--task", "oa", "--num-demos", "8",
          "--preset", "tiny", "--no-progress"]
@@ -113,3 +114,35 @@ def test_two_process_data_parallel_training(tmp_path: Path) -> None:
     assert final and final[0]["replicas_in_sync"] and final[0]["world_size"] == 2
     assert records(out, "train")[-1]["step"] == 20
     mpdiff.load(out)  # rank 0 wrote a complete run
+
+
+def test_an_eval_hook_chooses_the_best_checkpoint_instead_of_the_validation_loss(tmp_path: Path) -> None:
+    cfg, demos = resolve_config(str(OA), "mpd", "tiny", "oa", 8, {"train.eval_every": 50, "train.val_every": 25},
+                                steps=150)
+    scores = {50: 0.2, 100: 0.7, 150: 0.4}  # the middle evaluation is the best; validation would pick the end
+    calls = []
+
+    def hook(policy, normalizer, step: int) -> dict:  # noqa: ANN001
+        calls.append(step)
+        return {"score": scores[step], "successes": step}
+
+    result = train(cfg, tmp_path / "run", demos=demos, eval_hook=hook, progress=False)
+    assert calls == [50, 100, 150]
+    assert result["best"] == {"score": 0.7, "step": 100}
+    assert json.loads((tmp_path / "run" / "checkpoints" / "best" / "state.json").read_text())["step"] == 100
+    assert [r["successes"] for r in records(tmp_path / "run", "eval")] == [50, 100, 150]
+    assert len(records(tmp_path / "run", "val")) == 6  # validation still runs and is logged
+
+
+def test_train_with_a_task_selects_by_closed_loop_success(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    result = subprocess.run([*TRAIN, "--policy", "mpd", "--steps", "100", "--train.eval_every=100",
+                             "--train.eval_episodes=2", "--out", str(out)], capture_output=True, text=True,
+                            timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    (ev,) = records(out, "eval")
+    assert ev["step"] == 100 and ev["episodes"] == 2 and ev["successes"] in (0, 1, 2)
+    assert ev["score"] == pytest.approx(ev["successes"] / 2 + 1e-3 * ev["mode_entropy"])
+    assert 0 <= ev["mode_entropy"] <= 1 and ev["wall_s"] > 0
+    assert f"best = step 100, {ev['successes']}/2 successes" in result.stdout
+    assert json.loads((out / "checkpoints" / "best" / "state.json").read_text())["best"]["step"] == 100

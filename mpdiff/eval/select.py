@@ -1,0 +1,52 @@
+"""Checkpoint selection by closed-loop success: the hook `mpdiff train` calls every train.eval_every steps on a
+run with a --task (reference-mpd.md §3.6: the authors keep the model that does best in the environment).
+
+The rollouts draw their sampling noise from SELECT_SEED + the training seed, so the draws that choose a run's
+`best` checkpoint are not the draws of `mpdiff eval --seed 0..`, which measure it. The scenes themselves are
+fixed per episode index (and the obstacle-avoidance scene is the same in every episode), so what differs between
+the two is the policy's noise, as it does between two evaluations of one checkpoint.
+"""
+
+from __future__ import annotations
+
+import time
+
+from mpdiff.agent import Agent
+from mpdiff.data.normalize import Normalizer
+from mpdiff.data.spec import DatasetSpec
+from mpdiff.eval.evaluate import task_results
+from mpdiff.eval.metrics import MODES_OA, mode_entropy
+from mpdiff.eval.rollout import RolloutConfig, rollout
+from mpdiff.policies.base import Policy
+
+SELECT_SEED = 1_000_000
+
+
+def selection_score(successes: int, episodes: int, entropy: float | None) -> float:
+    """Success rate in [0, 1]; on obstacle avoidance ties go to the higher normalised mode entropy, which
+    moves the score by at most 0.001 (less than one success in 1000 episodes)."""
+    return successes / episodes + (1e-3 * entropy if entropy is not None else 0.0)
+
+
+def rollout_hook(task: str, spec: DatasetSpec, *, episodes: int, workers: int, seed: int):  # noqa: ANN201
+    """An eval hook for `mpdiff.train.train`: hook(ema_policy, normalizer, step) runs `episodes` rollouts of
+    `task` and returns {"score", "success_rate", "successes", "episodes", "wall_s"} (plus "mode_entropy" and
+    "distinct_modes" on obstacle avoidance)."""
+
+    def hook(policy: Policy, normalizer: Normalizer, step: int) -> dict:
+        start = time.perf_counter()
+        agent = Agent(policy, normalizer, spec)
+        cfg = RolloutConfig(task=task, episodes=episodes, seed=SELECT_SEED + seed, workers=workers)
+        done = rollout(agent, cfg, progress=False)
+        successes = sum(ep.success for ep in done)
+        out: dict = {"success_rate": successes / episodes, "successes": successes, "episodes": episodes}
+        entropy = None
+        results = [task_results(ep.infos) for ep in done]
+        if any("mode" in r for r in results):
+            modes = [r["mode"] for r, ep in zip(results, done, strict=True) if ep.success and r.get("mode", -1) >= 0]
+            entropy = mode_entropy(modes, MODES_OA)
+            out |= {"mode_entropy": entropy, "distinct_modes": len(set(modes))}
+        return {"score": selection_score(successes, episodes, entropy), **out,
+                "wall_s": time.perf_counter() - start}
+
+    return hook
