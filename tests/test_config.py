@@ -58,6 +58,7 @@ def test_obstacle_avoidance_presets_follow_the_authors(policy: str, preset: str)
     elif policy == "mpd":
         assert p["backbone"] == "transformer" and p["diffusion"]["sigma_max"] == 10.0
     assert cfg.train.steps == {"paper": 50000, "cpu": 20000, "tiny": 200}[preset]
+    assert p["t_act"] == (6 if preset == "cpu" else 12)
     # cpu: `best` by closed-loop success every 1000 steps (48 episodes); elsewhere by validation loss
     assert (cfg.train.eval_every, cfg.train.eval_episodes) == ((1000, 48) if preset == "cpu" else (0, 48))
     assert cfg.dataset.obs_keys == ("agent_pos",) and len(demos) == 2

@@ -8,8 +8,9 @@
 #     - noise levels for that scale: sigma in [0.01, 2], training density median 0.14 (loc -2, scale 1), 5 steps;
 #     - the FiLM-MLP backbone, which also sees the ProDMP's start (init_pos, init_vel): it fits this data faster
 #       per step and per second than the cpu transformer;
-#     - re-planning after 6 of the 12 predicted steps (t_act 6): in 192 episodes the same weights succeeded
-#       84-90 % against 61-74 % with t_act 12 (seed 0's two checkpoints) and 65 % against 62 % (seed 1's best);
+#     - re-planning after 6 of the 12 predicted steps (t_act 6, every policy on oa with cpu): in 192 episodes
+#       three of four MPD checkpoints did better than with t_act 12 (84, 90, 65 % against 61, 74, 62 %), one worse
+#       (52 against 57 %); DP-C 45/48 against 35/48;
 #     - lr 1e-3 and 20000 steps (every policy trains the same number of steps on a task and profile);
 #     - `best` is the checkpoint with the most successes in 48 closed-loop episodes, evaluated every 1000 steps
 #       (the authors also select by rollouts, reference-mpd.md §3.6); validation-loss selection chose
@@ -26,5 +27,8 @@ oa:
         diffusion: {sigma_min: 0.01, sigma_max: 2.0, loc: -2.0, scale: 1.0, num_steps: 5}
         optim: {lr: 0.001}
         t_act: 6
+      beso: {t_act: 6}
+      dp_t: {t_act: 6}
+      dp_c: {t_act: 6}
   train:
     cpu: {steps: 20000, eval_every: 1000, eval_episodes: 48}
