@@ -83,7 +83,7 @@ def _build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--preset", default="cpu", choices=PRESET_NAMES, metavar="PRESET",
                     help="model and budget profile: paper (the paper's, for a GPU), cpu (2 cores), tiny (tests); "
                          "a task may refine it (presets/tasks.yaml: with --task oa, cpu MPD uses its own recipe "
-                         "and every cpu policy trains 20000 steps)")
+                         "and every cpu policy trains 20000 steps, re-plans after 6 steps and is selected by rollouts)")
     tr.add_argument("--steps", type=_positive_int, default=None, metavar="N",
                     help="optimiser steps (default: the profile's)")
     tr.add_argument("--num-demos", type=_positive_int, default=None, metavar="K",
