@@ -13,8 +13,8 @@
 #       (52 against 57 %); DP-C 45/48 against 35/48;
 #     - lr 1e-3 and 20000 steps (every policy trains the same number of steps on a task and profile);
 #     - `best` is the checkpoint with the most successes in 48 closed-loop episodes, evaluated every 1000 steps
-#       (the authors also select by rollouts, reference-mpd.md §3.6); validation-loss selection chose
-#       checkpoints 10-20 points worse than others of the same run.
+#       (the authors also select by rollouts, reference-mpd.md §3.6): the success of checkpoints 1000 steps
+#       apart differs by 10-30 points, which the validation loss does not show.
 oa:
   policy:
     mpd:
