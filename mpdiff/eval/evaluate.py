@@ -60,6 +60,16 @@ def task_results(infos: list[dict]) -> dict:
     return out
 
 
+def mode_summary(records: list[dict]) -> dict:
+    """Normalised mode entropy, distinct modes and per-mode counts of the successful episodes, from records with
+    "success" and (obstacle avoidance) "mode"; {} when no record has a mode."""
+    if not any("mode" in r for r in records):
+        return {}
+    modes = [r["mode"] for r in records if r.get("mode", -1) >= 0 and r["success"]]
+    return {"mode_entropy": mode_entropy(modes, MODES_OA), "distinct_modes": len(set(modes)),
+            "modes": {str(m): modes.count(m) for m in sorted(set(modes))}}
+
+
 def demo_metrics(agent: Agent, run: dict, view: TaskView, t_act: int, per_step: int | None) -> tuple[dict, dict]:
     """Metrics of the run's training demonstrations (the same split as training, from the run's config.json
     `run`) and their tool-tip paths."""
@@ -171,11 +181,7 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
         if per_step is not None:
             latency["dense"] = _latency(agent, history, view.dt / per_step, latency_calls)
 
-    task = {}
-    modes = [r["mode"] for r in records if r.get("mode", -1) >= 0 and r["success"]]
-    if any("mode" in r for r in records):
-        task = {"mode_entropy": mode_entropy(modes, MODES_OA), "distinct_modes": len(set(modes)),
-                "modes": {str(m): modes.count(m) for m in sorted(set(modes))}}
+    task = mode_summary(records)
     commit, dirty = git_commit()
     result = {
         "task": cfg.task, "policy": config["policy_name"], "preset": config["preset"], "run": str(run_dir),

@@ -14,10 +14,10 @@ import time
 from mpdiff.agent import Agent
 from mpdiff.data.normalize import Normalizer
 from mpdiff.data.spec import DatasetSpec
-from mpdiff.eval.evaluate import task_results
-from mpdiff.eval.metrics import MODES_OA, mode_entropy
+from mpdiff.eval.evaluate import mode_summary, task_results
 from mpdiff.eval.rollout import RolloutConfig, rollout
 from mpdiff.policies.base import Policy
+from mpdiff.train import EvalHook
 
 SELECT_SEED = 1_000_000
 
@@ -28,7 +28,7 @@ def selection_score(successes: int, episodes: int, entropy: float | None) -> flo
     return successes / episodes + (1e-3 * entropy if entropy is not None else 0.0)
 
 
-def rollout_hook(task: str, spec: DatasetSpec, *, episodes: int, workers: int, seed: int):  # noqa: ANN201
+def rollout_hook(task: str, spec: DatasetSpec, *, episodes: int, workers: int, seed: int) -> EvalHook:
     """An eval hook for `mpdiff.train.train`: hook(ema_policy, normalizer, step) runs `episodes` rollouts of
     `task` and returns {"score", "success_rate", "successes", "episodes", "wall_s"} (plus "mode_entropy" and
     "distinct_modes" on obstacle avoidance)."""
@@ -40,13 +40,9 @@ def rollout_hook(task: str, spec: DatasetSpec, *, episodes: int, workers: int, s
         done = rollout(agent, cfg, progress=False)
         successes = sum(ep.success for ep in done)
         out: dict = {"success_rate": successes / episodes, "successes": successes, "episodes": episodes}
-        entropy = None
-        results = [task_results(ep.infos) for ep in done]
-        if any("mode" in r for r in results):
-            modes = [r["mode"] for r, ep in zip(results, done, strict=True) if ep.success and r.get("mode", -1) >= 0]
-            entropy = mode_entropy(modes, MODES_OA)
-            out |= {"mode_entropy": entropy, "distinct_modes": len(set(modes))}
-        return {"score": selection_score(successes, episodes, entropy), **out,
+        modes = mode_summary([task_results(ep.infos) | {"success": ep.success} for ep in done])
+        out |= {k: modes[k] for k in ("mode_entropy", "distinct_modes") if k in modes}
+        return {"score": selection_score(successes, episodes, modes.get("mode_entropy")), **out,
                 "wall_s": time.perf_counter() - start}
 
     return hook
