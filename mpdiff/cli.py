@@ -68,8 +68,9 @@ def _build_parser() -> argparse.ArgumentParser:
         description="Train a policy on demonstrations (one folder per demonstration, one .npz per key) and write a"
                     " run directory: config.json, normalizer.json, metrics.jsonl, loss.png, checkpoints/{last,best}."
                     " `best` has the lowest validation loss; with --task and train.eval_every > 0 (the oa cpu profile:"
-                    " every 1000 steps) it is instead the checkpoint with the most successes in train.eval_episodes"
-                    " closed-loop episodes, whose sampling noise is apart from mpdiff eval's."
+                    " every 1000 steps) it is instead the checkpoint with the highest selection score in"
+                    " train.eval_episodes closed-loop episodes (the success rate; on oa times the normalised mode"
+                    " entropy), whose sampling noise is apart from mpdiff eval's."
                     " Any further --section.key=value overrides a config field: train.* the loop (e.g."
                     " --train.val_every=200), data.* the dataset description, everything else the policy"
                     " (e.g. --t_pred=24, --optim.lr=3e-4, --net.d_model=128, --diffusion.num_steps=5).",
@@ -248,8 +249,9 @@ def _cmd_train(args: argparse.Namespace, extra: list[str]) -> int:
     evals = [r for r in result["records"] if r.get("kind") == "eval"]
     if evals:
         chosen = next((r for r in evals if r["step"] == result["best"]["step"]), evals[-1])
-        summary += f"; best = step {chosen['step']}, {chosen['successes']}/{chosen['episodes']} successes in the " \
-                   "selection rollouts"
+        modes = f", mode entropy {chosen['mode_entropy']:.2f}" if "mode_entropy" in chosen else ""
+        summary += f"; best = step {chosen['step']}, {chosen['successes']}/{chosen['episodes']} successes{modes} in " \
+                   "the selection rollouts"
     print(summary)
     return 0
 

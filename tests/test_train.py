@@ -17,6 +17,7 @@ from paths import OA
 
 import mpdiff
 from mpdiff.data.demos import load_demo
+from mpdiff.eval.select import selection_score
 from mpdiff.train import ema_decay, lr_factor, resolve_config, train
 
 TRAIN = [sys.executable, "-m", "mpdiff.cli", "train", "--data", str(OA), "--task", "oa", "--num-demos", "8",
@@ -134,6 +135,15 @@ def test_an_eval_hook_chooses_the_best_checkpoint_instead_of_the_validation_loss
     assert len(records(tmp_path / "run", "val")) == 6  # validation still runs and is logged
 
 
+def test_the_selection_score_needs_success_and_modes() -> None:
+    # measured selection rollouts: 48/48 in one mode (seed 1, all demonstrations, step 8000) must lose to 43/48
+    # in 17 modes (seed 0, step 17000); without modes (BTM, RT) the score is the success rate
+    one_mode, spread = selection_score(48, 48, 0.0), selection_score(43, 48, 0.83)
+    assert one_mode == 0.0 and spread == pytest.approx(43 / 48 * 0.83) and spread > one_mode
+    assert selection_score(46, 48, 0.77) < spread  # more successes in fewer modes
+    assert selection_score(0, 48, None) == 0.0 and selection_score(12, 48, None) == 0.25
+
+
 def test_train_with_a_task_selects_by_closed_loop_success(tmp_path: Path) -> None:
     out = tmp_path / "run"
     result = subprocess.run([*TRAIN, "--policy", "mpd", "--steps", "100", "--train.eval_every=100",
@@ -142,7 +152,7 @@ def test_train_with_a_task_selects_by_closed_loop_success(tmp_path: Path) -> Non
     assert result.returncode == 0, result.stderr[-2000:]
     (ev,) = records(out, "eval")
     assert ev["step"] == 100 and ev["episodes"] == 2 and ev["successes"] in (0, 1, 2)
-    assert ev["score"] == pytest.approx(ev["successes"] / 2 + 1e-3 * ev["mode_entropy"])
+    assert ev["score"] == pytest.approx(ev["successes"] / 2 * ev["mode_entropy"])
     assert 0 <= ev["mode_entropy"] <= 1 and ev["wall_s"] > 0
-    assert f"best = step 100, {ev['successes']}/2 successes" in result.stdout
+    assert f"best = step 100, {ev['successes']}/2 successes, mode entropy {ev['mode_entropy']:.2f}" in result.stdout
     assert json.loads((out / "checkpoints" / "best" / "state.json").read_text())["best"]["step"] == 100

@@ -23,9 +23,12 @@ SELECT_SEED = 1_000_000
 
 
 def selection_score(successes: int, episodes: int, entropy: float | None) -> float:
-    """Success rate in [0, 1]; on obstacle avoidance ties go to the higher normalised mode entropy, which
-    moves the score by at most 0.001 (less than one success in 1000 episodes)."""
-    return successes / episodes + (1e-3 * entropy if entropy is not None else 0.0)
+    """Success rate in [0, 1], on obstacle avoidance times the normalised mode entropy of the successes (in [0, 1]).
+
+    The product needs both: a checkpoint that succeeds every time in one way scores 0, as does one that never
+    succeeds (a seed-1 run's step 8000 had 48/48 successes in one mode; success first, entropy second kept it)."""
+    rate = successes / episodes
+    return rate if entropy is None else rate * entropy
 
 
 def rollout_hook(task: str, spec: DatasetSpec, *, episodes: int, workers: int, seed: int) -> EvalHook:
