@@ -69,8 +69,8 @@ def _build_parser() -> argparse.ArgumentParser:
                     " run directory: config.json, normalizer.json, metrics.jsonl, loss.png, checkpoints/{last,best}."
                     " `best` has the lowest validation loss; with --task and train.eval_every > 0 (the oa cpu profile:"
                     " every 1000 steps) it is instead the checkpoint with the highest selection score in"
-                    " train.eval_episodes closed-loop episodes (the success rate; on oa times the normalised mode"
-                    " entropy), whose sampling noise is apart from mpdiff eval's."
+                    " train.eval_episodes closed-loop episodes (the success rate; on oa times min(1, mode entropy /"
+                    " train.eval_min_entropy)), whose sampling noise is apart from mpdiff eval's."
                     " Any further --section.key=value overrides a config field: train.* the loop (e.g."
                     " --train.val_every=200), data.* the dataset description, everything else the policy"
                     " (e.g. --t_pred=24, --optim.lr=3e-4, --net.d_model=128, --diffusion.num_steps=5).",
@@ -238,7 +238,8 @@ def _cmd_train(args: argparse.Namespace, extra: list[str]) -> int:
     if cfg.task and cfg.train.eval_every:
         from mpdiff.eval.select import rollout_hook
 
-        hook = rollout_hook(cfg.task, cfg.dataset, episodes=cfg.train.eval_episodes, workers=2, seed=cfg.train.seed)
+        hook = rollout_hook(cfg.task, cfg.dataset, episodes=cfg.train.eval_episodes, workers=2, seed=cfg.train.seed,
+                            min_entropy=cfg.train.eval_min_entropy)
     result = train(cfg, run_dir, demos=demos, resume=bool(args.resume), device=device, eval_hook=hook,
                    progress=not args.no_progress)
     vals = [r for r in result["records"] if r.get("kind") == "val"]

@@ -51,6 +51,7 @@ class TrainConfig:
     checkpoint_every: int = 1000  # steps between checkpoints of `last` (and the end of training)
     eval_every: int = 0  # steps between closed-loop evaluations (runs with a task; 0: never); they choose `best`
     eval_episodes: int = 48  # episodes per closed-loop evaluation
+    eval_min_entropy: float = 0.7  # with modes (oa): the normalised mode entropy the score asks for (eval.select)
     grad_clip: float = 0.0  # max gradient norm (0: off, as the reference)
     deviation_windows: int = 256  # validation windows sampled for the start/end-point deviation
 
@@ -63,6 +64,8 @@ class TrainConfig:
                 raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
         if self.grad_clip < 0:
             raise ValueError(f"train.grad_clip must be >= 0, got {self.grad_clip}")
+        if not 0.0 <= self.eval_min_entropy <= 1.0:
+            raise ValueError(f"train.eval_min_entropy must be in [0, 1], got {self.eval_min_entropy}")
 
 
 @dataclass(frozen=True)

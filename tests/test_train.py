@@ -136,12 +136,14 @@ def test_an_eval_hook_chooses_the_best_checkpoint_instead_of_the_validation_loss
 
 
 def test_the_selection_score_needs_success_and_modes() -> None:
-    # measured selection rollouts: 48/48 in one mode (seed 1, all demonstrations, step 8000) must lose to 43/48
-    # in 17 modes (seed 0, step 17000); without modes (BTM, RT) the score is the success rate
-    one_mode, spread = selection_score(48, 48, 0.0), selection_score(43, 48, 0.83)
-    assert one_mode == 0.0 and spread == pytest.approx(43 / 48 * 0.83) and spread > one_mode
-    assert selection_score(46, 48, 0.77) < spread  # more successes in fewer modes
-    assert selection_score(0, 48, None) == 0.0 and selection_score(12, 48, None) == 0.25
+    # measured selection rollouts: 48/48 in one mode (seed 1, all demonstrations, step 8000) must lose to 38/48
+    # at entropy 0.78 (the same run's step 16000); above 0.7 more successes win (seed 0: 46/48 at 0.77, step
+    # 19000, against 43/48 at 0.83, step 17000), and equal success goes to the higher entropy
+    assert selection_score(48, 48, 0.0) == 0.0 < selection_score(38, 48, 0.78)
+    assert selection_score(46, 48, 0.77) > selection_score(43, 48, 0.83) > selection_score(43, 48, 0.76)
+    assert selection_score(24, 48, 0.35) == pytest.approx(0.5 * 0.35 / 0.7 + 0.00035)
+    assert selection_score(43, 48, 0.83, min_entropy=1.0) > selection_score(46, 48, 0.77, min_entropy=1.0)  # product
+    assert selection_score(12, 48, None) == 0.25  # no modes (BTM, RT): the success rate
 
 
 def test_train_with_a_task_selects_by_closed_loop_success(tmp_path: Path) -> None:
@@ -152,7 +154,8 @@ def test_train_with_a_task_selects_by_closed_loop_success(tmp_path: Path) -> Non
     assert result.returncode == 0, result.stderr[-2000:]
     (ev,) = records(out, "eval")
     assert ev["step"] == 100 and ev["episodes"] == 2 and ev["successes"] in (0, 1, 2)
-    assert ev["score"] == pytest.approx(ev["successes"] / 2 * ev["mode_entropy"])
+    assert ev["score"] == pytest.approx(ev["successes"] / 2 * min(1, ev["mode_entropy"] / 0.7)
+                                        + 1e-3 * ev["mode_entropy"])
     assert 0 <= ev["mode_entropy"] <= 1 and ev["wall_s"] > 0
     assert f"best = step 100, {ev['successes']}/2 successes, mode entropy {ev['mode_entropy']:.2f}" in result.stdout
     assert json.loads((out / "checkpoints" / "best" / "state.json").read_text())["best"]["step"] == 100

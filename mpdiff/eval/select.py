@@ -22,16 +22,23 @@ from mpdiff.train import EvalHook
 SELECT_SEED = 1_000_000
 
 
-def selection_score(successes: int, episodes: int, entropy: float | None) -> float:
-    """Success rate in [0, 1], on obstacle avoidance times the normalised mode entropy of the successes (in [0, 1]).
+def selection_score(successes: int, episodes: int, entropy: float | None, min_entropy: float = 0.7) -> float:
+    """Success rate in [0, 1]; with modes (obstacle avoidance) times min(1, entropy / min_entropy), entropy
+    normalised to [0, 1], plus 0.001 * entropy so that equal scores go to the more varied checkpoint.
 
-    The product needs both: a checkpoint that succeeds every time in one way scores 0, as does one that never
-    succeeds (a seed-1 run's step 8000 had 48/48 successes in one mode; success first, entropy second kept it)."""
+    A checkpoint must reach both: one that succeeds every time in one way scores 0 (a seed-1 run's step 8000 had
+    48/48 successes in one mode), and above min_entropy (the oa goal's 0.7) more modes no longer buy successes:
+    the plain product, min_entropy = 1, chose seed 0's step 17000 (43/48, entropy 0.83 in these rollouts) over
+    step 19000 (46/48, 0.77), which then succeeded 88 % against 91 % in 192 episodes of `mpdiff eval`."""
     rate = successes / episodes
-    return rate if entropy is None else rate * entropy
+    if entropy is None:
+        return rate
+    weight = min(1.0, entropy / min_entropy) if min_entropy > 0 else 1.0
+    return rate * weight + 1e-3 * entropy
 
 
-def rollout_hook(task: str, spec: DatasetSpec, *, episodes: int, workers: int, seed: int) -> EvalHook:
+def rollout_hook(task: str, spec: DatasetSpec, *, episodes: int, workers: int, seed: int,
+                 min_entropy: float = 0.7) -> EvalHook:
     """An eval hook for `mpdiff.train.train`: hook(ema_policy, normalizer, step) runs `episodes` rollouts of
     `task` and returns {"score", "success_rate", "successes", "episodes", "wall_s"} (plus "mode_entropy" and
     "distinct_modes" on obstacle avoidance)."""
@@ -45,7 +52,7 @@ def rollout_hook(task: str, spec: DatasetSpec, *, episodes: int, workers: int, s
         out: dict = {"success_rate": successes / episodes, "successes": successes, "episodes": episodes}
         modes = mode_summary([task_results(ep.infos) | {"success": ep.success} for ep in done])
         out |= {k: modes[k] for k in ("mode_entropy", "distinct_modes") if k in modes}
-        return {"score": selection_score(successes, episodes, modes.get("mode_entropy")), **out,
+        return {"score": selection_score(successes, episodes, modes.get("mode_entropy"), min_entropy), **out,
                 "wall_s": time.perf_counter() - start}
 
     return hook
