@@ -12,7 +12,7 @@
 #       three of four MPD checkpoints did better than with t_act 12 (84, 90, 65 % against 61, 74, 62 %), one worse
 #       (52 against 57 %); DP-C 45/48 against 35/48;
 #     - lr 1e-3 and 20000 steps (every policy trains the same number of steps on a task and profile);
-#     - `best` is the checkpoint with the highest success rate x normalised mode entropy in 48 closed-loop
+#     - `best` is the checkpoint with the highest success rate x min(1, mode entropy / 0.7) in 48 closed-loop
 #       episodes, evaluated every 1000 steps
 #       (the authors also select by rollouts, reference-mpd.md §3.6): the success of checkpoints 1000 steps
 #       apart differs by 10-30 points, which the validation loss does not show.
