@@ -2,6 +2,7 @@
 units, exact resume after SIGKILL, data-parallel training with two processes, and choosing `best` by closed-loop
 success."""
 
+import functools
 import json
 import os
 import signal
@@ -139,11 +140,12 @@ def test_the_selection_score_needs_success_and_modes() -> None:
     # measured selection rollouts: 48/48 in one mode (seed 1, all demonstrations, step 8000) must lose to 38/48
     # at entropy 0.78 (the same run's step 16000); above 0.7 more successes win (seed 0: 46/48 at 0.77, step
     # 19000, against 43/48 at 0.83, step 17000), and equal success goes to the higher entropy
-    assert selection_score(48, 48, 0.0) == 0.0 < selection_score(38, 48, 0.78)
-    assert selection_score(46, 48, 0.77) > selection_score(43, 48, 0.83) > selection_score(43, 48, 0.76)
-    assert selection_score(24, 48, 0.35) == pytest.approx(0.5 * 0.35 / 0.7 + 0.00035)
-    assert selection_score(43, 48, 0.83, min_entropy=1.0) > selection_score(46, 48, 0.77, min_entropy=1.0)  # product
-    assert selection_score(12, 48, None) == 0.25  # no modes (BTM, RT): the success rate
+    score = functools.partial(selection_score, min_entropy=0.7)  # the default of train.eval_min_entropy
+    assert score(48, 48, 0.0) == 0.0 < score(38, 48, 0.78)
+    assert score(46, 48, 0.77) > score(43, 48, 0.83) > score(43, 48, 0.76)
+    assert score(24, 48, 0.35) == pytest.approx(0.5 * 0.35 / 0.7 + 0.00035)
+    assert selection_score(43, 48, 0.83, 1.0) > selection_score(46, 48, 0.77, 1.0)  # the product
+    assert score(12, 48, None) == 0.25  # no modes (BTM, RT): the success rate
 
 
 def test_train_with_a_task_selects_by_closed_loop_success(tmp_path: Path) -> None:

@@ -22,7 +22,7 @@ from mpdiff.train import EvalHook
 SELECT_SEED = 1_000_000
 
 
-def selection_score(successes: int, episodes: int, entropy: float | None, min_entropy: float = 0.7) -> float:
+def selection_score(successes: int, episodes: int, entropy: float | None, min_entropy: float) -> float:
     """Success rate in [0, 1]; with modes (obstacle avoidance) times min(1, entropy / min_entropy), entropy
     normalised to [0, 1], plus 0.001 * entropy so that equal scores go to the more varied checkpoint.
 
@@ -38,10 +38,10 @@ def selection_score(successes: int, episodes: int, entropy: float | None, min_en
 
 
 def rollout_hook(task: str, spec: DatasetSpec, *, episodes: int, workers: int, seed: int,
-                 min_entropy: float = 0.7) -> EvalHook:
+                 min_entropy: float) -> EvalHook:
     """An eval hook for `mpdiff.train.train`: hook(ema_policy, normalizer, step) runs `episodes` rollouts of
-    `task` and returns {"score", "success_rate", "successes", "episodes", "wall_s"} (plus "mode_entropy" and
-    "distinct_modes" on obstacle avoidance)."""
+    `task` and returns {"score" (selection_score with min_entropy, train.eval_min_entropy), "success_rate",
+    "successes", "episodes", "wall_s"} (plus "mode_entropy" and "distinct_modes" on obstacle avoidance)."""
 
     def hook(policy: Policy, normalizer: Normalizer, step: int) -> dict:
         start = time.perf_counter()
