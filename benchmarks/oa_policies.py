@@ -34,7 +34,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0, help="training and evaluation seed")
     ap.add_argument("--workers", type=int, default=2, help="environment processes")
     ap.add_argument("--checkpoint", default="best",
-                    help="best (with the cpu profile: the most closed-loop successes in training) or last")
+                    help="best (with the cpu profile: the best closed-loop selection score in training) or last")
     ap.add_argument("--device", default="auto", help="training device")
     ap.add_argument("--out", default="runs/oa-cpu", help="folder of the runs")
     args = ap.parse_args()
