@@ -10,9 +10,11 @@ from mpdiff.nets.transformer import batched_conditions
 from mpdiff.policies.base import dense_times, interpolate_linear
 
 POLICIES = ["mpd", "beso", "dp_t", "dp_c"]
-# Test variants: name -> (policy, overrides). mpd_mlp is MPD with the FiLM-MLP backbone that also sees its start.
+# Test variants: name -> (policy, overrides). mpd_mlp and mpd_unet are MPD with the FiLM-MLP and the U-Net
+# backbone, both also seeing their start.
 VARIANTS = {name: (name, {}) for name in POLICIES}
 VARIANTS["mpd_mlp"] = ("mpd", {"backbone": "mlp", "condition_on_init": True})
+VARIANTS["mpd_unet"] = ("mpd", {"backbone": "unet", "condition_on_init": True})
 AMPLITUDE = 0.6  # lateral offset of the two ways around the obstacle, normalised units
 
 
@@ -66,8 +68,8 @@ def trained() -> dict:
     for name, (policy_name, overrides) in VARIANTS.items():
         policy = mpdiff.make_policy(policy_name, obs_dim=2, action_dim=2, preset="tiny",
                                     overrides={"t_obs": 2, **overrides})
-        # The U-Net learns this task faster per step (and each step costs more on a CPU).
-        out[name] = (policy, train(policy, steps=400 if name == "dp_c" else 1000))
+        # The U-Nets learn this task faster per step (and each step costs more on a CPU).
+        out[name] = (policy, train(policy, steps=400 if name in ("dp_c", "mpd_unet") else 1000))
     return out
 
 
@@ -113,7 +115,7 @@ def test_predict_is_fixed_by_generator_and_dense_output_matches(trained: dict, n
     torch.testing.assert_close(dense[:, 9::10], a, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("name", ["mpd", "mpd_mlp"])
+@pytest.mark.parametrize("name", ["mpd", "mpd_mlp", "mpd_unet"])
 def test_mpd_chunks_start_at_the_initial_state(trained: dict, name: str) -> None:
     policy, _ = trained[name]
     c = policy.config
@@ -210,7 +212,7 @@ def test_mpd_condition_on_init_lets_the_network_see_the_start() -> None:
     # start (init_pos, init_vel) too.
     obs, x, sigma = torch.randn(4, 3, 2), torch.randn(4, 12, 2), torch.full((4,), 0.3)
     pos, vel = torch.randn(4, 2), torch.randn(4, 2)
-    for backbone in ("transformer", "mlp"):
+    for backbone in ("transformer", "mlp", "unet"):
         for on in (False, True):
             torch.manual_seed(0)
             policy = mpdiff.make_policy("mpd", obs_dim=2, action_dim=2, preset="tiny",
@@ -220,7 +222,7 @@ def test_mpd_condition_on_init_lets_the_network_see_the_start() -> None:
             assert torch.equal(params, moved) != on, (backbone, on)
 
 
-@pytest.mark.parametrize("backbone", ["transformer", "mlp"])
+@pytest.mark.parametrize("backbone", ["transformer", "mlp", "unet"])
 def test_mpd_conditions_per_level_give_the_same_chunks(backbone: str) -> None:
     # predict() precomputes the network's condition for every level; the denoiser without it must agree.
     policy = mpdiff.make_policy("mpd", obs_dim=2, action_dim=2, preset="tiny",

@@ -14,6 +14,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mpdiff.nets.embeddings import SigmaEmbedding
+from mpdiff.nets.transformer import Cond
 
 
 @dataclass(frozen=True)
@@ -95,14 +96,20 @@ class ConditionalUnet1D(nn.Module):
                                    nn.Conv1d(cfg.down_dims[0], input_dim, 1))
         self.multiple = 2 ** (len(cfg.down_dims) - 1)
 
-    def forward(self, x: Tensor, step: Tensor, global_cond: Tensor) -> Tensor:
-        """x (B, H, D), step (B,) diffusion step (or c_noise), global_cond (B, cond) -> (B, H, D)."""
+    def condition(self, step: Tensor, global_cond: Tensor) -> Tensor:
+        """The FiLM condition (B, step_embed_dim + cond) of every residual block: [step embedding, global_cond]."""
+        return torch.cat([self.step_emb(step), global_cond], dim=-1)
+
+    def forward(self, x: Tensor, step: Tensor, global_cond: Tensor, *, cond: Tensor | None = None) -> Tensor:
+        """x (B, H, D), step (B,) diffusion step (or c_noise), global_cond (B, cond) -> (B, H, D); `cond`, if given,
+        is `condition(step, global_cond)` computed beforehand."""
         H = x.shape[1]
         pad = -H % self.multiple
         h = x.transpose(1, 2)  # (B, H, D) -> (B, D, H) for Conv1d
         if pad:
             h = F.pad(h, (0, pad), mode="replicate")
-        cond = torch.cat([self.step_emb(step), global_cond], dim=-1)
+        if cond is None:
+            cond = self.condition(step, global_cond)
         skips = []
         for res1, res2, downsample in self.down:
             h = res2(res1(h, cond), cond)
@@ -114,3 +121,32 @@ class ConditionalUnet1D(nn.Module):
             h = torch.cat([h, skips.pop()], dim=1)
             h = upsample(res2(res1(h, cond), cond))
         return self.final(h)[..., :H].transpose(1, 2)  # (B, D, H + pad) -> (B, H, D)
+
+
+class UNetReadout(nn.Module):
+    """F(c_in x, c_noise, obs) -> (B, output_dim) on the U-Net, with the call signature of `CausalTransformer`'s
+    "last" readout: the U-Net maps the noisy chunk to a chunk (B, H, D), which one linear layer reads out as the
+    output (MPD: the ProDMP parameters). The condition is the flattened observation history.
+
+    Args:
+        cfg: U-Net sizes.
+        input_dim: D, features of each action step; horizon: action steps H.
+        cond_dim: features of each observation step; t_obs: observation steps.
+        output_dim: features of the readout.
+    """
+
+    def __init__(self, cfg: UNetConfig, input_dim: int, cond_dim: int, t_obs: int, horizon: int,
+                 output_dim: int) -> None:
+        super().__init__()
+        self.unet = ConditionalUnet1D(cfg, input_dim, t_obs * cond_dim)
+        self.head = nn.Linear(horizon * input_dim, output_dim)
+
+    def condition(self, c_noise: Tensor, obs: Tensor, absorbed: bool = False) -> Cond:
+        """The U-Net's condition for c_noise (B,) and obs (B, t_obs, cond_dim), as a one-layer `Cond` so that the
+        policies' per-level precomputation (`batched_conditions`) applies."""
+        return [(self.unet.condition(c_noise, obs.flatten(1)),)]
+
+    def forward(self, x: Tensor, c_noise: Tensor, obs: Tensor, *, cond: Cond | None = None) -> Tensor:
+        """x (B, H, D) scaled noisy actions, c_noise (B,), obs (B, t_obs, cond_dim) -> (B, output_dim)."""
+        c = (cond if cond is not None else self.condition(c_noise, obs))[0][0]
+        return self.head(self.unet(x, c_noise, obs.flatten(1), cond=c).flatten(1))

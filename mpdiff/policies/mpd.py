@@ -6,8 +6,9 @@ at the previous commanded action with its velocity. Training regresses the decod
 demonstrated chunk (plain MSE); sampling follows the probability-flow ODE from sigma_max, and the final
 chunk is the ProDMP of the last denoiser call, so it can be re-decoded at any rate.
 
-F is the paper's causal transformer (`backbone: transformer`) or a FiLM residual MLP over the flattened chunk
-(`backbone: mlp`, nets/mlp.py). With `condition_on_init` F also sees the ProDMP's start (init_pos, init_vel dt),
+F is the paper's causal transformer (`backbone: transformer`), a FiLM residual MLP over the flattened chunk
+(`backbone: mlp`, nets/mlp.py) or Diffusion Policy's 1-D U-Net with a linear readout (`backbone: unet`,
+nets/unet1d.py). With `condition_on_init` F also sees the ProDMP's start (init_pos, init_vel dt),
 which the authors' network does not (reference-mpd.md §2.1): only the decode uses it there.
 """
 
@@ -23,6 +24,7 @@ from mpdiff.diffusion.karras import append_dims, get_sampler, get_sigmas, rand_l
 from mpdiff.nets.encoders import StateTokens
 from mpdiff.nets.mlp import FiLMMLP, MLPConfig
 from mpdiff.nets.transformer import CausalTransformer, Cond, TransformerConfig
+from mpdiff.nets.unet1d import UNetConfig, UNetReadout
 from mpdiff.policies.base import Policy, PolicyConfig, conditions_by_level
 from mpdiff.prodmp import ProDMP
 
@@ -71,21 +73,25 @@ class DiffusionConfig:
         return get_sigmas(self.schedule, self.num_steps, self.sigma_min, self.sigma_max)
 
 
+BACKBONES = ("transformer", "mlp", "unet")
+
+
 @dataclass(frozen=True)
 class MPDConfig(PolicyConfig):
     """Movement Primitive Diffusion; defaults are the paper's (reference-mpd.md §3.3, §10)."""
 
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     prodmp: ProDMPConfig = field(default_factory=ProDMPConfig)
-    backbone: str = "transformer"  # transformer (the paper's) | mlp (FiLM residual MLP over the whole chunk)
+    backbone: str = "transformer"  # transformer (the paper's) | mlp (FiLM residual MLP over the whole chunk) | unet
     net: TransformerConfig = field(default_factory=TransformerConfig)
     mlp: MLPConfig = field(default_factory=MLPConfig)
+    unet: UNetConfig = field(default_factory=UNetConfig)
     condition_on_init: bool = False  # also give the network init_pos and init_vel * dt (the ProDMP's start)
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.backbone not in ("transformer", "mlp"):
-            raise ValueError(f"backbone must be 'transformer' or 'mlp', got {self.backbone!r}")
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"backbone must be one of {BACKBONES}, got {self.backbone!r}")
         if self.predict_past:
             raise ValueError("predict_past is not supported by mpd: the ProDMP starts at the previous action")
 
@@ -107,8 +113,10 @@ class MPDPolicy(Policy):
         self.encoder = StateTokens(c.obs_dim, c.t_obs)
         cond_dim = self.encoder.out_dim + (2 * c.action_dim if c.condition_on_init else 0)
         if c.backbone == "mlp":
-            self.net: CausalTransformer | FiLMMLP = FiLMMLP(c.mlp, c.action_dim, cond_dim, c.t_obs, c.t_pred,
-                                                            self.prodmp.num_params)
+            self.net: CausalTransformer | FiLMMLP | UNetReadout = FiLMMLP(c.mlp, c.action_dim, cond_dim, c.t_obs,
+                                                                          c.t_pred, self.prodmp.num_params)
+        elif c.backbone == "unet":
+            self.net = UNetReadout(c.unet, c.action_dim, cond_dim, c.t_obs, c.t_pred, self.prodmp.num_params)
         else:
             self.net = CausalTransformer(c.net, c.action_dim, cond_dim, c.t_obs, c.t_pred, self.prodmp.num_params,
                                          readout="last")

@@ -13,11 +13,13 @@ mpd:
   paper: {}
   cpu:
     net: {n_layers: 4, d_model: 128, dropout_attn: 0.1}
+    unet: {down_dims: [64, 128, 256], step_embed_dim: 64}
     prodmp: {auto_scale_basis: true}
     optim: {batch_size: 64}
   tiny:
     net: {n_layers: 2, d_model: 64, n_heads: 4, dropout_attn: 0.0}
     mlp: {width: 128, n_blocks: 2, cond_dim: 64}
+    unet: {down_dims: [16, 32, 64], step_embed_dim: 16}
     prodmp: {auto_scale_basis: true}
     optim: {batch_size: 64, warmup_steps: 20, lr: 0.001}
 beso:
