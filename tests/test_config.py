@@ -53,7 +53,7 @@ def test_obstacle_avoidance_presets_follow_the_authors(policy: str, preset: str)
         assert p["prodmp"]["num_basis"] == 12
     # The cpu MPD's own recipe for this task (tasks.yaml); the paper profile keeps the authors' settings.
     if policy == "mpd" and preset == "cpu":
-        assert (p["backbone"], p["condition_on_init"], p["optim"]["lr"], p["t_act"]) == ("mlp", True, 1e-3, 6)
+        assert (p["backbone"], p["condition_on_init"], p["optim"]["lr"], p["t_act"]) == ("unet", True, 1e-4, 6)
         assert (p["diffusion"]["sigma_min"], p["diffusion"]["sigma_max"], p["diffusion"]["num_steps"]) == (0.01, 2.0, 5)
     elif policy == "mpd":
         assert p["backbone"] == "transformer" and p["diffusion"]["sigma_max"] == 10.0

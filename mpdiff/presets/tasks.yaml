@@ -6,12 +6,16 @@
 #     succeeded 0/48 after 5000 steps and collapsed to one mode after 20000. Given the ProDMP's start, the
 #     demonstrated chunks vary by about 0.1 normalised units, so:
 #     - noise levels for that scale: sigma in [0.01, 2], training density median 0.14 (loc -2, scale 1), 5 steps;
-#     - the FiLM-MLP backbone, which also sees the ProDMP's start (init_pos, init_vel): it fits this data faster
-#       per step and per second than the cpu transformer;
+#     - Diffusion Policy's 1-D U-Net (64/128/256 channels) as the backbone, its output chunk read out linearly as
+#       the ProDMP parameters, seeing the ProDMP's start (init_pos, init_vel) too, at the authors' lr 1e-4: seeds
+#       0, 1 and 2 succeeded in 93, 95 and 93 % of 192 episodes (mode entropy 0.82-0.85), the FiLM-MLP backbone
+#       (`backbone: mlp`, lr 1e-3, the previous recipe) in 91, 64 and 70 %, the cpu transformer far less; a step
+#       costs about twice the MLP's, and the MLP's motion was smoother (jerk 0.33 against 0.61-0.66 times the
+#       demonstrations');
 #     - re-planning after 6 of the 12 predicted steps (t_act 6, every policy on oa with cpu): in 192 episodes
 #       three of four MPD checkpoints did better than with t_act 12 (84, 90, 65 % against 61, 74, 62 %), one worse
 #       (52 against 57 %); DP-C 45/48 against 35/48;
-#     - lr 1e-3 and 20000 steps (every policy trains the same number of steps on a task and profile);
+#     - 20000 steps (every policy trains the same number of steps on a task and profile);
 #     - `best` is the checkpoint with the highest success rate x min(1, mode entropy / 0.7) in 48 closed-loop
 #       episodes, evaluated every 1000 steps
 #       (the authors also select by rollouts, reference-mpd.md §3.6): the success of checkpoints 1000 steps
@@ -23,10 +27,9 @@ oa:
   policy_by_profile:
     cpu:
       mpd:
-        backbone: mlp
+        backbone: unet
         condition_on_init: true
         diffusion: {sigma_min: 0.01, sigma_max: 2.0, loc: -2.0, scale: 1.0, num_steps: 5}
-        optim: {lr: 0.001}
         t_act: 6
       beso: {t_act: 6}
       dp_t: {t_act: 6}
