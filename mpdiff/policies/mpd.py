@@ -97,7 +97,8 @@ class MPDConfig(PolicyConfig):
 
 
 class MPDPolicy(Policy):
-    """MPD: a causal transformer whose last token is read out as ProDMP parameters (reference-mpd.md §2.1)."""
+    """MPD: a network F (`config.backbone`) whose output is the ProDMP parameters (reference-mpd.md §2.1: the
+    causal transformer's last token)."""
 
     config: MPDConfig
 
