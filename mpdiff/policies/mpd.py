@@ -1,7 +1,7 @@
 """Movement Primitive Diffusion (paper Sec. III; reference-mpd.md §2-3).
 
 The denoiser D(x; sigma) = decode(F(c_in x, c_noise, obs), init_pos, init_vel) with c_skip = 0 and c_out = 1: the
-transformer outputs ProDMP parameters, and every denoised estimate is a ProDMP trajectory that starts exactly
+network F outputs ProDMP parameters, and every denoised estimate is a ProDMP trajectory that starts exactly
 at the previous commanded action with its velocity. Training regresses the decoded trajectory onto the
 demonstrated chunk (plain MSE); sampling follows the probability-flow ODE from sigma_max, and the final
 chunk is the ProDMP of the last denoiser call, so it can be re-decoded at any rate.
