@@ -126,15 +126,20 @@ def _build_parser() -> argparse.ArgumentParser:
         "eval", formatter_class=_Formatter, help="evaluate a trained run in closed loop in a simulated task",
         description="Roll the run's policy out in parallel environment processes: predict a chunk from the last"
                     " t_obs observations and the commanded state, execute t_act actions, re-plan. Episode i resets"
-                    " with seed 1000 + i; a crashed or hanging worker is restarted and its episode counted as a"
-                    " failure. Writes OUT (the result JSON: success rate with a 95 % Wilson interval, every metric"
-                    " of design.md section 4, each also relative to the run's training demonstrations, latency,"
-                    " machine, git commit), OUT.episodes.jsonl, OUT.paths.npz and, with --video, mp4 files.",
+                    " with seed S + i (--reset-seed, default 1000); a crashed or hanging worker is restarted and its"
+                    " episode counted as a failure. Writes OUT (the result JSON: success rate with a 95 % Wilson"
+                    " interval, every metric of design.md section 4, each also relative to the run's training"
+                    " demonstrations, the reset seeds, latency, machine, git commit), OUT.episodes.jsonl,"
+                    " OUT.paths.npz and, with --video, mp4 files.",
         epilog="examples:\n  mpdiff eval runs/btm-mpd --task btm --episodes 100 --workers 2\n"
                "  mpdiff eval runs/btm-mpd --task btm --control-hz 50 --video 3")
     ev.add_argument("run", metavar="RUN_DIR", help="training run directory")
     ev.add_argument("--task", required=True, choices=("btm", "rt", "oa"), metavar="TASK", help="btm, rt or oa")
-    ev.add_argument("--episodes", type=_positive_int, default=50, metavar="N", help="episodes (reset seeds 1000 + i)")
+    ev.add_argument("--episodes", type=_positive_int, default=50, metavar="N", help="episodes (reset seeds S + i)")
+    ev.add_argument("--reset-seed", type=int, default=1000, metavar="S",
+                    help="episode i resets with seed S + i, recorded in the result. Demonstrations (mpdiff demos"
+                         " --seed 0) use 0, 1, ..., and the checkpoint-selection rollouts of mpdiff train use"
+                         " 500000 + i, so the default measures on episodes that neither saw")
     ev.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the policy's sampling noise")
     ev.add_argument("--workers", type=_positive_int, default=2, metavar="K",
                     help="environment processes; results are reproducible for the same seed and K")
@@ -317,8 +322,9 @@ def _cmd_eval(args: argparse.Namespace, extra: list[str]) -> int:
 
     if extra:
         raise InputError(f"unrecognized arguments: {' '.join(extra)}")
-    cfg = RolloutConfig(task=args.task, episodes=args.episodes, seed=args.seed, workers=args.workers,
-                        t_act=args.t_act, control_hz=args.control_hz, videos=args.video, timeout_s=args.timeout)
+    cfg = RolloutConfig(task=args.task, episodes=args.episodes, seed=args.seed, reset_seed=args.reset_seed,
+                        workers=args.workers, t_act=args.t_act, control_hz=args.control_hz, videos=args.video,
+                        timeout_s=args.timeout)
     result = evaluate(args.run, cfg, args.out, checkpoint=args.checkpoint, device=resolve_device(args.device),
                       progress=not args.no_progress)
     print(format_result(result))

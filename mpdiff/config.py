@@ -88,6 +88,15 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     return value
 
 
+def _default(f: dataclasses.Field) -> Any:
+    """The default value of field `f` (a fresh one from its default_factory), or None when it has none."""
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None
+
+
 def from_dict(cls: type[C], data: dict[str, Any], prefix: str = "") -> C:
     """Build config `cls` from a nested dict; missing keys keep their defaults, unknown keys raise InputError."""
     hints = _field_types(cls)
@@ -95,7 +104,14 @@ def from_dict(cls: type[C], data: dict[str, Any], prefix: str = "") -> C:
     unknown = sorted(set(data) - names)
     if unknown:
         raise InputError(f"{prefix}{unknown[0]}: unknown option; known: {', '.join(sorted(names))}")
-    kwargs = {k: _coerce(v, hints[k], f"{prefix}{k}") for k, v in data.items()}
+    defaults = {f.name: _default(f) for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for k, v in data.items():
+        if isinstance(v, dict) and dataclasses.is_dataclass(defaults[k]):
+            # A partial mapping refines the default this class gives the field (its default_factory), not the
+            # nested class's own defaults: `optim: {batch_size: 64}` keeps BESO's betas and warm-up.
+            v = merge(to_dict(defaults[k]), v)
+        kwargs[k] = _coerce(v, hints[k], f"{prefix}{k}")
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as e:

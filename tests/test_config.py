@@ -62,3 +62,39 @@ def test_obstacle_avoidance_presets_follow_the_authors(policy: str, preset: str)
     # cpu: `best` by closed-loop success every 1000 steps (48 episodes); elsewhere by validation loss
     assert (cfg.train.eval_every, cfg.train.eval_episodes) == ((1000, 48) if preset == "cpu" else (0, 48))
     assert cfg.dataset.obs_keys == ("agent_pos",) and len(demos) == 2
+
+
+def _leaves(tree: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(_leaves(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = tuple(value) if isinstance(value, list) else value
+    return out
+
+
+@pytest.mark.parametrize("preset", ["cpu", "tiny"])
+@pytest.mark.parametrize("policy", ["mpd", "beso", "dp_t", "dp_c"])
+def test_a_profile_changes_only_the_fields_it_names(policy: str, preset: str) -> None:
+    # A partial section such as `optim: {batch_size: 64}` refines the policy's own defaults (BESO's betas,
+    # DP-C's weight decay, BESO's 5 sampler steps), not the nested class's generic ones.
+    from mpdiff.config import load_preset
+    from mpdiff.policies.registry import policy_config
+
+    named = _leaves(load_preset("policies.yaml")[policy][preset])
+    paper = _leaves(to_dict(policy_config(policy, 4, 2, "paper")))
+    profile = _leaves(to_dict(policy_config(policy, 4, 2, preset)))
+    changed = {k for k in paper if paper[k] != profile[k]}
+    assert changed <= set(named), f"{policy}/{preset} changed fields it does not name: {changed - set(named)}"
+    assert all(profile[k] == v for k, v in named.items())
+
+
+def test_an_override_keeps_the_policys_nested_defaults() -> None:
+    from mpdiff.policies.registry import policy_config
+
+    beso = policy_config("beso", 4, 2, "cpu", {"diffusion.sigma_max": 2.0})
+    assert beso.diffusion.num_steps == 5 and beso.diffusion.sigma_max == 2.0
+    assert beso.optim.betas == (0.9, 0.95) and beso.optim.warmup_steps == 1000
+    dpc = policy_config("dp_c", 4, 2, "cpu", {"ddpm.sampler": "ddim"})
+    assert dpc.ddpm.num_steps == 10 and dpc.optim.weight_decay == 1e-6

@@ -24,6 +24,7 @@ from mpdiff.data.info import dataset_summary
 from mpdiff.data.normalize import Normalizer
 from mpdiff.data.spec import DatasetSpec, load_spec
 from mpdiff.data.windows import fit_normalizer, make_windows, split_demos
+from mpdiff.errors import InputError
 
 T_OBS, T_PRED = 3, 12
 WINDOW = T_OBS + T_PRED - 1  # 14
@@ -176,6 +177,30 @@ def test_pad_start_adds_windows_that_repeat_the_first_frame(raw: dict, spec: Dat
     shifted = padded.batch(torch.tensor([2]))
     for key in same:
         torch.testing.assert_close(shifted[key], same[key])
+
+
+def test_pad_end_makes_the_last_steps_current_states_whose_targets_hold_still(raw: dict, spec: DatasetSpec,
+                                                                                demos: list) -> None:
+    norm = _numpy_normalizer(raw, list(raw))
+    padded = make_windows(demos, dataclasses.replace(spec, pad_end=T_PRED - 1), norm, T_OBS, T_PRED)
+    assert len(padded) == 4341 + (T_PRED - 1) * 74
+    # The last window of the first demonstration: its current state is the demonstration's last frame.
+    name, first = next(iter(raw.items()))
+    last = len(first["action"]) + T_PRED - 1 - WINDOW  # start of its last window
+    batch = padded.batch(torch.tensor([last]))
+    pos = (first["agent_pos"] - norm.offset["agent_pos"]) / norm.scale["agent_pos"]
+    act = (first["action"] - norm.offset["action"]) / norm.scale["action"]
+    np.testing.assert_allclose(batch["obs"][0, -1].numpy(), pos[-1], atol=1e-6)
+    np.testing.assert_allclose(batch["action"][0, T_OBS - 1:].numpy(), np.repeat(act[-1:], T_PRED, 0), atol=1e-6)
+    np.testing.assert_allclose(batch["init_pos"][0].numpy(), act[-2], atol=1e-6)  # a_{t-1}: a real frame
+    after = padded.batch(torch.tensor([last + 1]))  # past the end: nothing of the next demonstration leaks in
+    np.testing.assert_allclose(after["obs"][0, 0].numpy(), (raw[list(raw)[1]]["agent_pos"][0] - norm.offset[
+        "agent_pos"]) / norm.scale["agent_pos"], atol=1e-6)
+    # A demonstration shorter than one window trains once padded (mpdiff demos records BTM episodes of 13 steps).
+    short = dataclasses.replace(demos[0], arrays={k: v[:WINDOW - 1] for k, v in demos[0].arrays.items()})
+    with pytest.raises(InputError, match="shorter than one window"):
+        make_windows([short], spec, norm, T_OBS, T_PRED)
+    assert len(make_windows([short], dataclasses.replace(spec, pad_end=T_PRED - 1), norm, T_OBS, T_PRED)) == T_PRED - 1
 
 
 # -- normaliser --------------------------------------------------------------------------------------------------

@@ -154,9 +154,11 @@ def test_eval_cli_videos_and_report_in_a_browser(run: Path, tmp_path: Path) -> N
     shutil.copytree(run, tmp_path / "run")
     run = tmp_path / "run"
     code = main(["eval", str(run), "--task", "btm", "--episodes", "2", "--workers", "2", "--video", "1",
-                 "--checkpoint", "last", "--no-progress"])
+                 "--checkpoint", "last", "--reset-seed", "7000", "--no-progress"])
     assert code == 0
     result = json.loads((run / "eval" / "btm.json").read_text())
+    episodes = [json.loads(line) for line in (run / "eval" / "btm.episodes.jsonl").read_text().splitlines()]
+    assert result["reset_seed"] == 7000 and [e["seed"] for e in episodes] == [7000, 7001]
     videos = sorted((run / "eval" / "btm.videos").glob("*.mp4"))
     assert result["episodes"] == 2 and len(videos) == 1 and videos[0].stat().st_size > 10_000
     page = write_report(run)

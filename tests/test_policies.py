@@ -1,11 +1,10 @@
 """Policies: shapes, argument checks, determinism, and that each one learns a bimodal task and samples both modes."""
 
-import math
-
 import pytest
 import torch
 
 import mpdiff
+from mpdiff.data.toy import AMPLITUDE, bimodal_batch, mode_paths
 from mpdiff.nets.transformer import batched_conditions
 from mpdiff.policies.base import dense_times, interpolate_linear
 
@@ -15,35 +14,6 @@ POLICIES = ["mpd", "beso", "dp_t", "dp_c"]
 VARIANTS = {name: (name, {}) for name in POLICIES}
 VARIANTS["mpd_mlp"] = ("mpd", {"backbone": "mlp", "condition_on_init": True})
 VARIANTS["mpd_unet"] = ("mpd", {"backbone": "unet", "condition_on_init": True})
-AMPLITUDE = 0.6  # lateral offset of the two ways around the obstacle, normalised units
-
-
-def bimodal_batch(size: int, t_obs: int, t_pred: int, dt: float, generator: torch.Generator) -> dict:
-    """Paths from (0, -0.6) moving up at 1 unit/s that pass an obstacle at x = 0 on the left or the right:
-    x(t) = side * A * sin(pi t / (t_pred dt))^2. The start is at rest laterally, so nothing in the observation or
-    the initial state tells the side: a policy must keep both modes."""
-    side = torch.where(torch.rand(size, generator=generator) < 0.5, -1.0, 1.0)
-    k = torch.arange(-(t_obs - 1), t_pred + 1, dtype=torch.float32)  # window steps relative to a_{t-1}
-    phase = (k.clamp(min=0) * dt / (t_pred * dt)) * math.pi
-    x = side[:, None] * AMPLITUDE * torch.sin(phase) ** 2
-    y = (-0.6 + dt * k).expand(size, -1)
-    actions = torch.stack([x, y], dim=-1)  # (B, t_obs + t_pred, 2): a_{t - t_obs} .. a_{t + t_pred - 1}
-    obs = actions[:, :t_obs] + 0.01 * torch.randn(size, t_obs, 2, generator=generator)
-    return {
-        "obs": obs,
-        "action": actions[:, 1:],  # (B, t_obs - 1 + t_pred, 2), starting at a_{t - t_obs + 1}
-        "init_pos": actions[:, t_obs - 1],  # a_{t-1}
-        "init_vel": (actions[:, t_obs - 1] - actions[:, t_obs - 2]) / dt,
-    }
-
-
-def mode_paths(t_pred: int, dt: float) -> torch.Tensor:
-    k = torch.arange(1, t_pred + 1, dtype=torch.float32)
-    x = AMPLITUDE * torch.sin(k / t_pred * math.pi) ** 2
-    y = -0.6 + dt * k
-    return torch.stack([torch.stack([-x, y], -1), torch.stack([x, y], -1)])  # (2, T, 2): left, right
-
-
 def train(policy: mpdiff.policies.base.Policy, steps: int, seed: int = 0) -> list[float]:
     c = policy.config
     g = torch.Generator().manual_seed(seed)

@@ -161,3 +161,28 @@ def test_train_with_a_task_selects_by_closed_loop_success(tmp_path: Path) -> Non
     assert 0 <= ev["mode_entropy"] <= 1 and ev["wall_s"] > 0
     assert f"best = step 100, {ev['successes']}/2 successes, mode entropy {ev['mode_entropy']:.2f}" in result.stdout
     assert json.loads((out / "checkpoints" / "best" / "state.json").read_text())["best"]["step"] == 100
+
+
+def test_selection_rollouts_reset_on_seeds_that_evaluation_does_not_use(monkeypatch: pytest.MonkeyPatch) -> None:
+    # `best` must be chosen on other episodes than `mpdiff eval` measures (reset seeds 1000 + i by default) and
+    # than the demonstrations were recorded on (0, 1, ...).
+    import mpdiff
+    import mpdiff.eval.select as select
+    from mpdiff.data.spec import DatasetSpec
+    from mpdiff.eval.rollout import RESET_SEED
+
+    seen = []
+
+    def fake_rollout(agent, cfg, progress):  # noqa: ANN001, ANN202
+        seen.append(cfg)
+        return []
+
+    monkeypatch.setattr(select, "rollout", fake_rollout)
+    hook = select.rollout_hook("btm", DatasetSpec(dt=0.1, obs_keys=("x",), action_key="a"), episodes=48, workers=1,
+                               seed=3, min_entropy=0.7)
+    policy = mpdiff.make_policy("mpd", 2, 2, preset="tiny")
+    hook(policy, None, 100)  # the fake rollout never uses the agent's normaliser
+    (cfg,) = seen
+    assert cfg.reset_seed == select.SELECT_RESET_SEED and cfg.seed == select.SELECT_SEED + 3
+    selection = range(cfg.reset_seed, cfg.reset_seed + cfg.episodes)
+    assert not set(selection) & set(range(RESET_SEED, RESET_SEED + 10_000)) and min(selection) > 10_000

@@ -28,6 +28,8 @@ class DatasetSpec:
     # of the normalised positions (v[0] = 0), in normalised units per second (§6.2 step 5)
     normalization: str = "minmax"  # minmax: to [-1, 1]; standard: zero mean, unit std (fitted on training demos)
     pad_start: int = 0  # repeat the first frame this many times (the env starts with t_obs copies)
+    pad_end: int = 0  # repeat the last frame this many times, so the states of a demonstration's last t_pred - 1
+    # steps are also a window's current state (their targets: hold still), as Diffusion Policy's sampler pads
     skip_short: bool = False  # drop demonstrations shorter than one window instead of failing
     val_fraction: float = 0.1  # share of demonstrations held out, split by demonstration
     image_keys: tuple[str, ...] = ()  # keys read lazily as frames
@@ -41,8 +43,8 @@ class DatasetSpec:
             raise ValueError(f"normalization must be one of {NORMALIZATIONS}, got {self.normalization!r}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
-        if self.pad_start < 0:
-            raise ValueError(f"pad_start must be >= 0, got {self.pad_start}")
+        if self.pad_start < 0 or self.pad_end < 0:
+            raise ValueError(f"pad_start and pad_end must be >= 0, got {self.pad_start} and {self.pad_end}")
         for derived, source in self.velocities.items():
             if source in self.velocities:
                 raise ValueError(f"velocities: {derived} is derived from another derived key {source}")
@@ -64,8 +66,9 @@ def load_spec(data_dir: Path, task: str | None) -> DatasetSpec:
     """`data_dir/dataset.yaml` when present, else the preset of `task`. Raises InputError when neither exists."""
     path = Path(data_dir) / "dataset.yaml"
     presets = load_preset("datasets.yaml")
-    if task is not None and task not in presets:
-        raise InputError(f"--task: unknown task {task!r}; known: {', '.join(presets)}")
+    known = sorted(set(presets) | set(load_preset("tasks.yaml")))
+    if task is not None and task not in known:
+        raise InputError(f"--task: unknown task {task!r}; known: {', '.join(known)}")
     if path.exists():
         try:
             values = yaml.safe_load(path.read_text()) or {}
@@ -77,6 +80,7 @@ def load_spec(data_dir: Path, task: str | None) -> DatasetSpec:
             return from_dict(DatasetSpec, values)
         except InputError as e:
             raise InputError(f"{path}: {e}") from e
-    if task is None:
-        raise InputError(f"{data_dir}: no dataset.yaml here; pass --task ({', '.join(presets)}) to describe the data")
+    if task not in presets:
+        raise InputError(f"{data_dir}: no dataset.yaml here; pass --task ({', '.join(presets)}) to describe the data"
+                         " or record the data with mpdiff demos, which writes one")
     return from_dict(DatasetSpec, presets[task])

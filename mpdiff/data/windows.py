@@ -85,7 +85,8 @@ class Windows:
 
 
 def make_windows(demos: list[Demo], spec: DatasetSpec, norm: Normalizer, t_obs: int, t_pred: int) -> Windows:
-    """Windows of t_obs + t_pred - 1 steps, stride 1, inside each demonstration (after `spec.pad_start`).
+    """Windows of t_obs + t_pred - 1 steps, stride 1, inside each demonstration (after `spec.pad_start` copies of
+    its first frame and `spec.pad_end` of its last; padded frames have zero velocity).
 
     Raises InputError naming a demonstration shorter than one window, unless spec.skip_short."""
     if t_obs < 2:
@@ -94,8 +95,9 @@ def make_windows(demos: list[Demo], spec: DatasetSpec, norm: Normalizer, t_obs: 
     obs, action, vel, starts, offset = [], [], [], [], 0
     for demo in demos:
         arrays = demo.arrays
-        if spec.pad_start:
-            arrays = {k: np.concatenate([np.repeat(a[:1], spec.pad_start, 0), a]) for k, a in arrays.items()}
+        if spec.pad_start or spec.pad_end:
+            arrays = {k: np.concatenate([np.repeat(a[:1], spec.pad_start, 0), a, np.repeat(a[-1:], spec.pad_end, 0)])
+                      for k, a in arrays.items()}
         length = len(next(iter(arrays.values())))
         if length < window:
             if spec.skip_short:

@@ -186,7 +186,8 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
     result = {
         "task": cfg.task, "policy": config["policy_name"], "preset": config["preset"], "run": str(run_dir),
         "checkpoint": checkpoint, "training_steps": agent.step, "demos": demos, "seed": cfg.seed,
-        "episodes": len(records), "workers": cfg.workers, "t_act": t_act, "control_hz": cfg.control_hz,
+        "reset_seed": cfg.reset_seed, "episodes": len(records), "workers": cfg.workers, "t_act": t_act,
+        "control_hz": cfg.control_hz,
         "git_commit": commit, "git_dirty": dirty, "machine": machine_info(agent.device),
         "success_rate": rate, "success_interval": [low, high], "successes": successes,
         "failed_episodes": [{"index": r["index"], "reason": r["failure"]} for r in records if r["failure"]],
@@ -232,7 +233,7 @@ def format_result(result: dict) -> str:
     low, high = result["success_interval"]
     lines = [f"{result['task']} / {result['policy']} ({result['preset']}, {result['training_steps']} steps): success "
              f"{result['successes']}/{result['episodes']} = {result['success_rate']:.0%} "
-             f"(95 % Wilson interval {low:.0%}-{high:.0%})"]
+             f"(95 % Wilson interval {low:.0%}-{high:.0%}), reset seeds {result.get('reset_seed', 1000)} + i"]
     if result["failed_episodes"]:
         lines.append(f"  {len(result['failed_episodes'])} episodes failed to run: "
                      + "; ".join(f"#{f['index']}: {f['reason']}" for f in result["failed_episodes"][:3]))

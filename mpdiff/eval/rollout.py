@@ -4,8 +4,9 @@ The loop: every active environment gets a chunk predicted from its last t_obs ob
 state, executes t_act actions of it (all of them in its worker, one message per chunk), and re-plans. All workers
 advance in lock step and the agent predicts for all of them in one batched call, so an evaluation is
 reproducible for a given seed and worker count. There is no auto-reset: a finished slot takes the next episode
-index, which resets with seed 1000 + index. A worker that crashes, raises or stays silent past the timeout is
-killed and replaced; its episode is recorded as failed with the reason, and the evaluation goes on.
+index, which resets with seed reset_seed + index (1000 by default). A worker that crashes, raises or stays silent
+past the timeout is killed and replaced; its episode is recorded as failed with the reason, and the evaluation goes
+on.
 
 With `control_hz`, every chunk is also sampled at that rate (MPD re-decodes its ProDMP, the baselines interpolate
 linearly) and each control step follows those setpoints (`env.set_path`), as a real robot's controller would.
@@ -27,7 +28,7 @@ from mpdiff.envs.worker import Worker
 from mpdiff.errors import InputError
 from mpdiff.eval.tasks import TaskView, task_view
 
-RESET_SEED = 1000  # episode i resets with seed RESET_SEED + i (design.md §5)
+RESET_SEED = 1000  # by default episode i resets with seed RESET_SEED + i (design.md §5)
 
 
 @dataclass(frozen=True)
@@ -36,7 +37,8 @@ class RolloutConfig:
 
     task: str
     episodes: int = 50
-    seed: int = 0  # the policy's sampling noise; reset seeds are fixed per episode index
+    seed: int = 0  # the policy's sampling noise
+    reset_seed: int = RESET_SEED  # episode i resets with seed reset_seed + i (demonstrations use 0, 1, ...)
     workers: int = 2  # environment processes
     t_act: int | None = None  # executed steps per chunk (None: the policy's t_act)
     control_hz: float | None = None  # execute the chunks at this setpoint rate (None: the control rate)
@@ -159,7 +161,7 @@ def rollout(agent: Agent, cfg: RolloutConfig, *, progress: bool = True, make_env
         for slot in slots:
             if slot.episode is None and queue:
                 index = queue.pop(0)
-                slot.episode = Episode(index=index, seed=RESET_SEED + index)
+                slot.episode = Episode(index=index, seed=cfg.reset_seed + index)
                 reason = slot.worker.send(("reset", slot.episode.seed))
                 pending.append((slot, reason, time.monotonic() + cfg.timeout_s))
         for slot, reason, deadline in pending:

@@ -1,10 +1,11 @@
 """Checkpoint selection by closed-loop success: the hook `mpdiff train` calls every train.eval_every steps on a
 run with a --task (reference-mpd.md §3.6: the authors keep the model that does best in the environment).
 
-The rollouts draw their sampling noise from SELECT_SEED + the training seed, so the draws that choose a run's
-`best` checkpoint are not the draws of `mpdiff eval --seed 0..`, which measure it. The scenes themselves are
-fixed per episode index (and the obstacle-avoidance scene is the same in every episode), so what differs between
-the two is the policy's noise, as it does between two evaluations of one checkpoint.
+The rollouts reset episode i with seed SELECT_RESET_SEED + i and draw their sampling noise from SELECT_SEED + the
+training seed, so neither the scenes nor the draws that choose a run's `best` checkpoint are those of
+`mpdiff eval` (reset seeds 1000 + i by default, noise seed 0..) or of the demonstrations (reset seeds 0, 1, ...),
+and the evaluation measures the checkpoint on unseen episodes. (The obstacle-avoidance scene is the same in every
+episode; there only the policy's noise differs.)
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from mpdiff.policies.base import Policy
 from mpdiff.train import EvalHook
 
 SELECT_SEED = 1_000_000
+SELECT_RESET_SEED = 500_000
 
 
 def selection_score(successes: int, episodes: int, entropy: float | None, min_entropy: float) -> float:
@@ -46,7 +48,8 @@ def rollout_hook(task: str, spec: DatasetSpec, *, episodes: int, workers: int, s
     def hook(policy: Policy, normalizer: Normalizer, step: int) -> dict:
         start = time.perf_counter()
         agent = Agent(policy, normalizer, spec)
-        cfg = RolloutConfig(task=task, episodes=episodes, seed=SELECT_SEED + seed, workers=workers)
+        cfg = RolloutConfig(task=task, episodes=episodes, seed=SELECT_SEED + seed, reset_seed=SELECT_RESET_SEED,
+                            workers=workers)
         done = rollout(agent, cfg, progress=False)
         successes = sum(ep.success for ep in done)
         out: dict = {"success_rate": successes / episodes, "successes": successes, "episodes": episodes}

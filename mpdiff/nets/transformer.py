@@ -32,6 +32,7 @@ class TransformerConfig:
     dropout_emb: float = 0.0  # on the summed token and positional embeddings
     n_cond_layers: int = 0  # 0: a token-wise MLP encodes the condition; > 0: that many encoder layers
     sigma_factor: int = 4  # hidden width of the sigma-embedding MLP = sigma_factor * E
+    causal: bool = True  # causal self-attention over the action tokens (the authors', Diffusion Policy's)
 
     def __post_init__(self) -> None:
         for name in ("n_layers", "n_heads", "d_model", "ff_factor", "sigma_factor"):
@@ -47,12 +48,13 @@ class TransformerConfig:
 
 
 class SelfAttention(nn.Module):
-    """Causal multi-head self-attention over x (B, T, E). With last_only, only the last token's output
-    (B, 1, E) is computed: it attends to every token, so the result is the same as the last row of the full one."""
+    """Multi-head self-attention over x (B, T, E), causal or bidirectional. With last_only, only the last token's
+    output (B, 1, E) is computed: it attends to every token either way, so the result is the last row of the full
+    one."""
 
-    def __init__(self, d_model: int, n_heads: int, dropout: float) -> None:
+    def __init__(self, d_model: int, n_heads: int, dropout: float, causal: bool = True) -> None:
         super().__init__()
-        self.n_heads, self.dropout = n_heads, dropout
+        self.n_heads, self.dropout, self.causal = n_heads, dropout, causal
         self.qkv = nn.Linear(d_model, 3 * d_model)
         self.proj = nn.Linear(d_model, d_model)
 
@@ -62,7 +64,7 @@ class SelfAttention(nn.Module):
         if last_only:
             q = q[:, :, -1:]
         p = self.dropout if self.training else 0.0
-        y = F.scaled_dot_product_attention(q, k, v, dropout_p=p, is_causal=not last_only)
+        y = F.scaled_dot_product_attention(q, k, v, dropout_p=p, is_causal=self.causal and not last_only)
         return self.proj(y.transpose(1, 2).reshape(B, q.shape[2], E))  # (B, nh, T, hs) -> (B, T, E)
 
 
@@ -122,7 +124,7 @@ class DecoderBlock(nn.Module):
         super().__init__()
         E, p = cfg.d_model, cfg.dropout_attn
         self.ln_self, self.ln_cross, self.ln_mlp = nn.LayerNorm(E), nn.LayerNorm(E), nn.LayerNorm(E)
-        self.self_attn = SelfAttention(E, cfg.n_heads, p)
+        self.self_attn = SelfAttention(E, cfg.n_heads, p, cfg.causal)
         self.cross_attn = CrossAttention(E, cfg.n_heads, p)
         self.mlp = nn.Sequential(nn.Linear(E, cfg.ff_factor * E), nn.GELU(), nn.Dropout(p),
                                  nn.Linear(cfg.ff_factor * E, E))
