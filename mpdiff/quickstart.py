@@ -60,7 +60,7 @@ def quickstart(out: Path, *, task: str = "btm", policy: str = "mpd", demos: int 
             print(f"resuming {run} at step {done}")
             train(cfg, run, resume=state.exists(), device=dev)
     else:
-        cfg, loaded = resolve_config(str(data), policy, preset, steps=steps, seed=seed)
+        cfg, loaded = resolve_config(str(data), policy, preset, task=task, steps=steps, seed=seed)
         train(cfg, run, demos=loaded, device=dev)
     times["training"] = time.perf_counter() - start
 

@@ -63,6 +63,12 @@ def test_learns_both_modes(trained: dict, name: str) -> None:
     # steps (tiny, seeds 0 and 1): median 0.08 (mpd), 0.17 (beso), 0.12-0.13 (dp_t), 0.03 (dp_c). MPD's 3 Euler
     # steps leave 28 % of samples between the modes after 600 steps and 14 % after 1200, hence 1000 steps.
     assert rmse.min(dim=1).values.median() < 0.2, f"{name}: samples are far from both modes"
+    # Bidirectional attention (BESO, DP-T) and BESO's EDM target and noise levels (issue 15), measured with
+    # benchmarks/toy_bimodal.py at 1000 steps (seeds 0, 1): DP-T 0.006 against 0.104 with causal attention, BESO
+    # 0.032 against 0.139 with the MPD authors' causal attention, plain MSE of D and sigma density.
+    bound = {"dp_t": 0.05, "beso": 0.07}.get(name)
+    if bound is not None:
+        assert rmse.min(dim=1).values.median() < bound, f"{name}: samples are further from the modes than measured"
     peak = chunk[:, c.t_pred // 2 - 1, 0].abs()  # lateral offset at the obstacle, A = 0.6 on either side
     through = (peak < AMPLITUDE / 2).float().mean().item()  # a collapsed (mode-averaging) policy: about 1
     assert through < 0.3, f"{name}: {through:.0%} of samples run into the obstacle instead of passing it"

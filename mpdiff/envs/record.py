@@ -24,6 +24,11 @@ TASKS = ("btm", "rt")
 RETRY_SEED_OFFSET = 1_000_003  # attempt a of episode i uses seed + i + a * offset
 MAX_ATTEMPTS = 5
 
+# pad_start t_obs - 1 and pad_end t_pred - 1 (for the default t_obs 3, t_pred 12), as Diffusion Policy's sampler
+# pads: a rollout starts with t_obs copies of the first observation, and the expert's episodes end at success, so
+# without the end padding the last 11 states of every demonstration (a third of a BTM episode) are never a
+# window's current state. On BTM (MPD, cpu, seed 0, 100 held-out episodes) success rose from 71 to 84 % with it,
+# and to 93 % re-planning after 6 steps (59 % without it); docs/experiments/learning.md.
 DATASETS = {
     "btm": {
         "dt": 0.1,
@@ -32,6 +37,8 @@ DATASETS = {
         "action_key": "action",
         "velocities": {"left_pd_velocity": "left_pd_state", "right_pd_velocity": "right_pd_state"},
         "normalization": "minmax",
+        "pad_start": 2,
+        "pad_end": 11,
         "val_fraction": 0.1,
     },
     "rt": {
@@ -41,6 +48,8 @@ DATASETS = {
         "action_key": "action",
         "velocities": {"gripper_tpsd_velocity": "gripper_tpsd_state"},
         "normalization": "minmax",
+        "pad_start": 2,
+        "pad_end": 11,
         "val_fraction": 0.1,
     },
 }

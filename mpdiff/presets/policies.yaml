@@ -8,7 +8,12 @@
 #      MPD's ProDMP basis columns are scaled to peak 1 (auto_scale_basis): the raw weight columns peak near 0.01,
 #      so the head must otherwise output weights in the hundreds. On the bimodal test task the tiny model's
 #      median sample error after 400 steps fell from 0.18 to 0.09 with it (see issue #2 note).
-# tiny: for tests only; a few seconds of training.
+#      BESO and DP-T attend bidirectionally over their action tokens (`net.causal: false`; the authors' causal
+#      attention is `--net.causal=true`): every action token is read out, and with causal attention the executed
+#      first tokens cannot see the later ones. BESO regresses on the EDM target (`loss_weighting: edm`, the
+#      original BESO's; the MPD authors' plain MSE of D is `none`) with its noise levels (ln sigma centred on
+#      ln sigma_data = ln 0.5, sigma_max 1). Measured in docs/experiments/learning.md.
+# tiny: for tests only; a few seconds of training. The same policy recipes as cpu.
 mpd:
   paper: {}
   cpu:
@@ -25,18 +30,22 @@ mpd:
 beso:
   paper: {}
   cpu:
-    net: {n_layers: 4, d_model: 128, dropout_attn: 0.1}
+    net: {n_layers: 4, d_model: 128, dropout_attn: 0.1, causal: false}
+    loss_weighting: edm
+    diffusion: {loc: -0.6931471805599453, sigma_max: 1.0}
     optim: {batch_size: 64}
   tiny:
-    net: {n_layers: 2, d_model: 64, n_heads: 4, dropout_attn: 0.0}
+    net: {n_layers: 2, d_model: 64, n_heads: 4, dropout_attn: 0.0, causal: false}
+    loss_weighting: edm
+    diffusion: {loc: -0.6931471805599453, sigma_max: 1.0}
     optim: {batch_size: 64, warmup_steps: 20, lr: 0.001}
 dp_t:
   paper: {}
   cpu:
-    net: {n_layers: 4, d_model: 128, dropout_attn: 0.1}
+    net: {n_layers: 4, d_model: 128, dropout_attn: 0.1, causal: false}
     optim: {batch_size: 64}
   tiny:
-    net: {n_layers: 2, d_model: 64, n_heads: 4, dropout_attn: 0.0}
+    net: {n_layers: 2, d_model: 64, n_heads: 4, dropout_attn: 0.0, causal: false}
     optim: {batch_size: 64, warmup_steps: 20, lr: 0.001}
 dp_c:
   paper: {}

@@ -36,3 +36,21 @@ oa:
       dp_c: {t_act: 6}
   train:
     cpu: {steps: 20000, eval_every: 1000, eval_episodes: 48}
+# btm, rt: every cpu policy re-plans after 6 of its 12 steps (t_act 6). With the demonstrations padded
+#     (mpdiff demos writes pad_start 2, pad_end 11), MPD on BTM succeeded in 93 of 100 held-out episodes with
+#     t_act 6 against 84 with 12 (cpu, seed 0; docs/experiments/learning.md): the markers must end within 3 mm
+#     of their targets, and re-planning corrects the last approach.
+btm:
+  policy_by_profile:
+    cpu:
+      mpd: {t_act: 6}
+      beso: {t_act: 6}
+      dp_t: {t_act: 6}
+      dp_c: {t_act: 6}
+rt:
+  policy_by_profile:
+    cpu:
+      mpd: {t_act: 6}
+      beso: {t_act: 6}
+      dp_t: {t_act: 6}
+      dp_c: {t_act: 6}
