@@ -3,8 +3,9 @@
 import numpy as np
 
 from mpdiff.cli import main
-from mpdiff.envs.btm import BimanualTissueManipulationEnv
+from mpdiff.envs.btm import TARGET_RADIUS_MM, BimanualTissueManipulationEnv
 from mpdiff.envs.experts.btm import V_MAX, BTMExpert
+from mpdiff.envs.record import SETTLE_STEPS
 
 
 def test_expert_succeeds_within_human_velocity_limits() -> None:
@@ -42,6 +43,16 @@ def test_demos_command_writes_a_dataset_that_info_and_train_accept(tmp_path, cap
                  "--out", str(run), "--no-progress", "--data.val_fraction=0"]) == 0
     assert (run / "checkpoints" / "last" / "weights.safetensors").exists()
     assert main(["demos", "--task", "btm", "--num", "1", "--out", str(out), "--no-progress"]) == 2  # not empty
+    # The expert goes on for SETTLE_STEPS after the first success: the last rows lie inside the 3 mm test, not on
+    # its edge, and the dataset description pads the windows at both ends.
+    markers = np.load(folders[0] / "marker_positions.npz")["arr_0"]
+    targets = np.load(folders[0] / "target_positions.npz")["arr_0"]
+    distance = np.maximum(np.linalg.norm(markers[:, :2] - targets[:, :2], axis=1),
+                          np.linalg.norm(markers[:, 2:] - targets[:, 2:], axis=1))
+    inside = np.flatnonzero(distance < TARGET_RADIUS_MM)
+    assert inside[0] == len(distance) - SETTLE_STEPS["btm"] and distance[-1] < 0.8 * TARGET_RADIUS_MM
+    spec = (out / "dataset.yaml").read_text()
+    assert "pad_start: 2" in spec and "pad_end: 11" in spec
 
 
 

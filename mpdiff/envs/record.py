@@ -54,6 +54,11 @@ DATASETS = {
     },
 }
 MAX_STEPS = {"btm": 150, "rt": 250}
+# Expert steps recorded after the first success step. BTM's test (both markers within 3 mm) ends an episode the
+# moment it passes, so a demonstration would end on the threshold and a policy that learns to hold still there
+# stalls just outside it; the expert keeps converging for these steps, and the demonstration must still succeed
+# at its end.
+SETTLE_STEPS = {"btm": 5, "rt": 0}
 
 
 def record_episode(task: str, seed: int, images: bool = False) -> tuple[dict[str, np.ndarray] | None, dict]:
@@ -72,7 +77,8 @@ def record_episode(task: str, seed: int, images: bool = False) -> tuple[dict[str
     expert = Expert(env, rng)
     rows: dict[str, list] = {}
     info = {"is_success": False}
-    for step in range(MAX_STEPS[task]):
+    settle, succeeded_at = SETTLE_STEPS[task], None
+    for step in range(MAX_STEPS[task] + settle):
         action = expert.act(obs)
         row = {**obs, "action": action, "time": np.array(step * 0.1)}
         if task == "btm":
@@ -85,7 +91,13 @@ def record_episode(task: str, seed: int, images: bool = False) -> tuple[dict[str
         for key, value in row.items():
             rows.setdefault(key, []).append(np.asarray(value))
         obs, _, terminated, truncated, info = env.step(action)
-        if terminated or truncated:
+        if succeeded_at is None and info["is_success"]:
+            succeeded_at = step
+        if truncated or (terminated and not info["is_success"]):
+            break
+        if succeeded_at is not None and step - succeeded_at >= settle:
+            break
+        if succeeded_at is None and step + 1 >= MAX_STEPS[task]:
             break
     env.close()
     summary = {"seed": seed, "steps": step + 1, "success": bool(info["is_success"]), "strategy": expert.style.strategy}
