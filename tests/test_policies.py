@@ -169,6 +169,17 @@ def test_last_token_readout_equals_full_computation() -> None:
     torch.testing.assert_close(fast, net.head(net.ln_f(h[:, -1])), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("causal", [True, False])
+def test_causal_attention_hides_later_action_tokens_and_bidirectional_does_not(causal: bool) -> None:
+    net = mpdiff.make_policy("dp_t", obs_dim=3, action_dim=2, preset="tiny", overrides={"net.causal": causal}).net
+    net.eval()
+    x, c_noise, obs = torch.randn(2, net.horizon, 2), torch.rand(2) * 99, torch.randn(2, 3, 3)
+    changed = x.clone()
+    changed[:, -1] += 1.0  # only the last action token
+    first = net(x, c_noise, obs)[:, 0], net(changed, c_noise, obs)[:, 0]
+    assert torch.equal(*first) == causal
+
+
 @pytest.mark.parametrize("name", ["mpd", "beso", "dp_t"])
 def test_conditions_computed_for_all_levels_at_once_give_the_same_network_output(name: str) -> None:
     # In eval mode the batched conditions also take the absorbed inference form of the cross-attention.
