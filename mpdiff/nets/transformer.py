@@ -3,8 +3,8 @@
 A pre-LN transformer decoder over the (noisy) action steps, conditioned by cross-attention on a memory of
 1 + t_obs tokens: the noise-level embedding, then one token per observation step. Self-attention is causal (the
 authors') or, with `causal: false`, bidirectional. With `memory_mask` (the predict-past baselines) action token i
-sees condition token j only if i >= j - 1. The readout is either a linear head on every token (BESO, DP-T) or, for MPD, LayerNorm and a bias-free linear map of the
-last token to the ProDMP parameters.
+sees condition token j only if i >= j - 1. The readout is either a linear head on every token (BESO, DP-T) or,
+for MPD, LayerNorm and a bias-free linear map of the last token to the ProDMP parameters.
 """
 
 from __future__ import annotations
