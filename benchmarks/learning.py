@@ -1,11 +1,11 @@
 """Does a policy learn a task? Train K seeds and evaluate each on held-out episodes, in one resumable command.
 
-    python benchmarks/learning.py TASK POLICY --seeds K --data DIR [--preset cpu] [--episodes 100]
+    python benchmarks/learning.py TASK POLICY --seeds K --data DIR [--first-seed F] [--preset cpu] [--episodes 100]
         [--reset-seed 5000] [--jobs 2] [--out learning] [--section.key=value ...]
 
-For seed k = 0 .. K-1 it runs `mpdiff train --data DIR --task TASK --policy POLICY --preset PRESET --seed k` into
-OUT/TASK/POLICY[-TAG]/seedk (TAG names the overrides, if any), then `mpdiff eval RUN --task TASK --episodes N
---reset-seed S` on the run's `best` checkpoint. The evaluation's reset seeds S + i (default 5000 + i) are
+For seed k = F .. F+K-1 (--first-seed F, default 0) it runs `mpdiff train --data DIR --task TASK --policy POLICY
+--preset PRESET --seed k` into OUT/TASK/POLICY[-TAG]/seedk (TAG names the overrides, if any), then `mpdiff eval
+RUN --task TASK --episodes N --reset-seed S` on the run's `best` (or --checkpoint last) checkpoint. The evaluation's reset seeds S + i (default 5000 + i) are
 neither the demonstrations' (mpdiff demos: 0, 1, ...), nor the checkpoint-selection rollouts' (500000 + i), nor
 `mpdiff eval`'s default 1000 + i, so nothing that trained or chose the checkpoint saw those episodes.
 
@@ -88,7 +88,8 @@ def main() -> int:
     parser.add_argument("task", choices=("btm", "rt", "oa"))
     parser.add_argument("policy", choices=("mpd", "beso", "dp_t", "dp_c"))
     parser.add_argument("--data", required=True, help="demonstrations (oa: ../shared/data/obstacle_avoidance)")
-    parser.add_argument("--seeds", type=int, default=3, help="training seeds 0 .. K-1")
+    parser.add_argument("--seeds", type=int, default=3, help="training seeds F .. F+K-1")
+    parser.add_argument("--first-seed", type=int, default=0, metavar="F", help="the first training seed")
     parser.add_argument("--preset", default="cpu", choices=("paper", "cpu", "tiny"))
     parser.add_argument("--episodes", type=int, default=100, help="evaluation episodes per seed")
     parser.add_argument("--reset-seed", type=int, default=5000, help="evaluation episode i resets with S + i")
@@ -104,7 +105,8 @@ def main() -> int:
     print(f"{args.task} / {args.policy} ({args.preset}) {' '.join(overrides)} -> {root}; evaluation on reset seeds "
           f"{args.reset_seed} + i, {args.episodes} episodes, {args.checkpoint} checkpoint", flush=True)
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        futures = {seed: pool.submit(one_seed, args, overrides, seed, root) for seed in range(args.seeds)}
+        seeds = range(args.first_seed, args.first_seed + args.seeds)
+        futures = {seed: pool.submit(one_seed, args, overrides, seed, root) for seed in seeds}
         results = {}
         for seed, future in futures.items():
             results[seed] = future.result()
