@@ -5,9 +5,10 @@
 
 For seed k = F .. F+K-1 (--first-seed F, default 0) it runs `mpdiff train --data DIR --task TASK --policy POLICY
 --preset PRESET --seed k` into OUT/TASK/POLICY[-TAG]/seedk (TAG names the overrides, if any), then `mpdiff eval
-RUN --task TASK --episodes N --reset-seed S` on the run's `best` (or --checkpoint last) checkpoint. The evaluation's reset seeds S + i (default 5000 + i) are
-neither the demonstrations' (mpdiff demos: 0, 1, ...), nor the checkpoint-selection rollouts' (500000 + i), nor
-`mpdiff eval`'s default 1000 + i, so nothing that trained or chose the checkpoint saw those episodes.
+RUN --task TASK --episodes N --reset-seed S` on the run's `best` (or --checkpoint last) checkpoint. The
+evaluation's reset seeds S + i (default 5000 + i) are neither the demonstrations' (mpdiff demos: 0, 1, ...), nor
+the checkpoint-selection rollouts' (500000 + i), nor `mpdiff eval`'s default 1000 + i, so nothing that trained or
+chose the checkpoint saw those episodes.
 
 Killed and restarted, it keeps finished evaluations, resumes an interrupted training from its last checkpoint
 and starts what is missing. `--jobs J` runs J seeds side by side, each with one torch thread (OMP_NUM_THREADS=1;
