@@ -93,8 +93,8 @@ def test_a_profile_changes_only_the_fields_it_names(policy: str, preset: str) ->
 def test_an_override_keeps_the_policys_nested_defaults() -> None:
     from mpdiff.policies.registry import policy_config
 
-    beso = policy_config("beso", 4, 2, "cpu", {"diffusion.sigma_max": 2.0})
-    assert beso.diffusion.num_steps == 5 and beso.diffusion.sigma_max == 2.0
-    assert beso.optim.betas == (0.9, 0.95) and beso.optim.warmup_steps == 1000
+    beso = policy_config("beso", 4, 2, "paper", {"diffusion.sigma_max": 2.0, "optim.lr": 3e-4})
+    assert beso.diffusion.num_steps == 5 and beso.diffusion.sigma_max == 2.0 and beso.optim.lr == 3e-4
+    assert beso.optim.betas == (0.9, 0.95) and beso.optim.warmup_steps == 1000 and beso.optim.ema_max_decay == 0.9999
     dpc = policy_config("dp_c", 4, 2, "cpu", {"ddpm.sampler": "ddim"})
     assert dpc.ddpm.num_steps == 10 and dpc.optim.weight_decay == 1e-6

@@ -12,8 +12,9 @@
 #      attention is `--net.causal=true`): every action token is read out, and with causal attention the executed
 #      first tokens cannot see the later ones. BESO regresses on the EDM target (`loss_weighting: edm`, the
 #      original BESO's; the MPD authors' plain MSE of D is `none`) with its noise levels (ln sigma centred on
-#      ln sigma_data = ln 0.5, sigma_max 1). DP-T trains at lr 5e-4 after 500 warm-up steps: at the authors' 1e-4
-#      after 1000 it is far from converged within a CPU budget. Measured in docs/experiments/learning.md.
+#      ln sigma_data = ln 0.5, sigma_max 1). BESO and DP-T train at lr 5e-4 after 500 warm-up steps (the authors
+#      give both the same optimiser): at their 1e-4 after 1000, DP-T is far from converged within a CPU budget.
+#      Measured in docs/experiments/learning.md.
 # tiny: for tests only; a few seconds of training. The same policy recipes as cpu.
 mpd:
   paper: {}
@@ -34,7 +35,7 @@ beso:
     net: {n_layers: 4, d_model: 128, dropout_attn: 0.1, causal: false}
     loss_weighting: edm
     diffusion: {loc: -0.6931471805599453, sigma_max: 1.0}
-    optim: {batch_size: 64}
+    optim: {batch_size: 64, lr: 0.0005, warmup_steps: 500}
   tiny:
     net: {n_layers: 2, d_model: 64, n_heads: 4, dropout_attn: 0.0, causal: false}
     loss_weighting: edm
