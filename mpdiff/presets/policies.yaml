@@ -13,7 +13,8 @@
 #      first tokens cannot see the later ones. BESO regresses on the EDM target (`loss_weighting: edm`, the
 #      original BESO's; the MPD authors' plain MSE of D is `none`) with its noise levels (ln sigma centred on
 #      ln sigma_data = ln 0.5, sigma_max 1). BESO and DP-T train at lr 5e-4 after 500 warm-up steps (the authors
-#      give both the same optimiser): at their 1e-4 after 1000, DP-T is far from converged within a CPU budget.
+#      give both the same optimiser), MPD at 5e-4 after its 500: at the authors' 1e-4 they are far from converged
+#      within a CPU budget.
 #      Measured in docs/experiments/learning.md.
 # tiny: for tests only; a few seconds of training. The same policy recipes as cpu.
 mpd:
@@ -22,7 +23,7 @@ mpd:
     net: {n_layers: 4, d_model: 128, dropout_attn: 0.1}
     unet: {down_dims: [64, 128, 256], step_embed_dim: 64}
     prodmp: {auto_scale_basis: true}
-    optim: {batch_size: 64}
+    optim: {batch_size: 64, lr: 0.0005}
   tiny:
     net: {n_layers: 2, d_model: 64, n_heads: 4, dropout_attn: 0.0}
     mlp: {width: 128, n_blocks: 2, cond_dim: 64}

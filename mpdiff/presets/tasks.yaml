@@ -16,6 +16,7 @@ oa:
       mpd:
         backbone: unet
         condition_on_init: true
+        optim: {lr: 1.0e-4}
         diffusion: {sigma_min: 0.01, sigma_max: 2.0, loc: -2.0, scale: 1.0, num_steps: 5}
         t_act: 6
       beso: {t_act: 6}
