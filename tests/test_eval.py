@@ -56,8 +56,9 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_a_rollout_records_exactly_what_the_demonstrator_records() -> None:
     # The expert's episode from reset seed 1000, replayed through the workers as episode 0 (seed 1000), gives
-    # the same rows, so rollouts and demonstrations are measured identically: every ratio is exactly 1.
-    demo, summary = record_episode("btm", RESET_SEED)
+    # the same rows, so rollouts and demonstrations are measured identically: every ratio is exactly 1. (Recorded
+    # without the settle steps that `mpdiff demos` adds after the environment's episode has ended.)
+    demo, summary = record_episode("btm", RESET_SEED, settle=0)
     assert summary["success"]
     spec = DatasetSpec(dt=0.1, obs_keys=("left_pd_state", "right_pd_state"), action_key="action")
     episodes = rollout(ReplayAgent(demo["action"], spec), RolloutConfig(task="btm", episodes=1, workers=1),

@@ -61,8 +61,12 @@ MAX_STEPS = {"btm": 150, "rt": 250}
 SETTLE_STEPS = {"btm": 5, "rt": 0}
 
 
-def record_episode(task: str, seed: int, images: bool = False) -> tuple[dict[str, np.ndarray] | None, dict]:
-    """One expert episode from reset seed `seed`: the arrays to store (None if it failed) and a summary."""
+def record_episode(task: str, seed: int, images: bool = False,
+                   settle: int | None = None) -> tuple[dict[str, np.ndarray] | None, dict]:
+    """One expert episode from reset seed `seed`: the arrays to store (None if it failed) and a summary.
+
+    `settle`: expert steps recorded after the first success (default SETTLE_STEPS[task]; 0 stops where the
+    environment's episode ends)."""
     if task not in TASKS:
         raise InputError(f"--task: demonstrations exist for {', '.join(TASKS)}, not {task!r}")
     if task == "btm":
@@ -77,7 +81,7 @@ def record_episode(task: str, seed: int, images: bool = False) -> tuple[dict[str
     expert = Expert(env, rng)
     rows: dict[str, list] = {}
     info = {"is_success": False}
-    settle, succeeded_at = SETTLE_STEPS[task], None
+    settle, succeeded_at = SETTLE_STEPS[task] if settle is None else settle, None
     for step in range(MAX_STEPS[task] + settle):
         action = expert.act(obs)
         row = {**obs, "action": action, "time": np.array(step * 0.1)}
