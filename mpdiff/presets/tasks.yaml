@@ -6,7 +6,7 @@
 #     with the highest success rate x min(1, mode entropy / 0.7) in 48 closed-loop episodes every 1000 steps.
 #     MPD uses Diffusion Policy's 1-D U-Net (64/128/256) read out linearly as the ProDMP parameters and seeing the
 #     ProDMP's start, at lr 1e-4, with noise levels for the scale of the chunks (sigma in [0.01, 2], training
-#     median 0.14, 5 Euler steps). The measurements behind it are in the README ("Obstacle avoidance").
+#     median 0.14, 5 Euler steps). The measurements: docs/experiments/obstacle-avoidance.md.
 oa:
   policy:
     mpd:
