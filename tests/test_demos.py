@@ -6,6 +6,7 @@ from mpdiff.cli import main
 from mpdiff.envs.btm import TARGET_RADIUS_MM, BimanualTissueManipulationEnv
 from mpdiff.envs.experts.btm import V_MAX, BTMExpert
 from mpdiff.envs.record import SETTLE_STEPS
+from mpdiff.envs.rt import rope_passed
 
 
 def test_expert_succeeds_within_human_velocity_limits() -> None:
@@ -62,5 +63,14 @@ def test_rt_demos_thread_the_rope_and_train(tmp_path, capsys) -> None:
     folders = sorted(p for p in out.iterdir() if p.is_dir())
     points = np.load(folders[0] / "rope_tracking_points.npz")["arr_0"]
     assert points.shape[1] == 48  # 16 rope points, tip first
+    # The expert keeps pushing for SETTLE_STEPS after the rope first passes, and it stays through the ring: a
+    # demonstration that ended at the first passing step taught the policy to stall at the ring.
+    for folder in folders:
+        points = np.load(folder / "rope_tracking_points.npz")["arr_0"].reshape(-1, 16, 3)
+        eye = np.load(folder / "eyelet_center_pose.npz")["arr_0"]
+        yaw = np.radians(eye[0, 3])
+        normal = np.array([-np.sin(yaw), np.cos(yaw), 0.0])
+        passed = np.array([rope_passed(p, e[:3], normal) for p, e in zip(points, eye)])
+        assert np.flatnonzero(passed)[0] == len(passed) - SETTLE_STEPS["rt"] and passed[-SETTLE_STEPS["rt"]:].all()
     assert main(["train", "--data", str(out), "--policy", "beso", "--preset", "tiny", "--steps", "2",
                  "--out", str(tmp_path / "run"), "--no-progress", "--data.val_fraction=0"]) == 0

@@ -58,7 +58,7 @@ MAX_STEPS = {"btm": 150, "rt": 250}
 # moment it passes, so a demonstration would end on the threshold and a policy that learns to hold still there
 # stalls just outside it; the expert keeps converging for these steps, and the demonstration must still succeed
 # at its end.
-SETTLE_STEPS = {"btm": 5, "rt": 0}
+SETTLE_STEPS = {"btm": 5, "rt": 5}
 
 
 def record_episode(task: str, seed: int, images: bool = False,

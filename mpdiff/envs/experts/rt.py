@@ -15,12 +15,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from mpdiff.envs.kinematics import tool_pose
-from mpdiff.envs.rt import CONTROL_DT, PTSD_HIGH, PTSD_LOW, RCM, RopeThreadingEnv
+from mpdiff.envs.rt import CONTROL_DT, PTSD_HIGH, PTSD_LOW, RCM, RopeThreadingEnv, rope_passed
 
 V_MAX = np.array([12.0, 12.0, 25.0, 12.0])  # deg/s, deg/s, deg/s, mm/s
 STRATEGIES = ("from_above", "from_side")
 PRE_DISTANCE_MM = 12.0  # the pre-threading point lies this far in front of the ring
 THROUGH_DISTANCE_MM = 16.0
+THREADED_PUSH_MM = 4.0
 
 
 @dataclass
@@ -72,6 +73,9 @@ class RTExpert:
         centre, normal = self.env.ring()
         heading = tip[:2] - held[:2]
         heading_error = np.degrees(np.arctan2(heading[0] * normal[1] - heading[1] * normal[0], heading @ normal[:2]))
+        if rope_passed(self.env.rope_points(), centre, normal):
+            # threaded: keep pushing (a drooping tip past the ring would otherwise look like a miss beside it)
+            self.phase = "threaded"
         pre = centre - PRE_DISTANCE_MM * normal
         if self.phase == "approach" and np.linalg.norm((tip - pre)[:2]) > 4.0:
             # from above: stay 10 mm over the ring height until roughly in front of it; from the side: 3 mm, so
@@ -87,6 +91,8 @@ class RTExpert:
             if offset @ normal > 0 and lateral > 3.5 or lateral > 8.0 or self.through_steps > 40:
                 self.phase = "approach"
         goal = pre if self.phase == "approach" else centre + THROUGH_DISTANCE_MM * normal
+        if self.phase == "threaded":
+            goal = tip + THREADED_PUSH_MM * normal  # straight on along the ring's axis, not back to a point
         tip_local = np.linalg.solve(tool_pose(RCM, self.q), np.append(tip, 1.0))
         jac = _tip_jacobian(self.q, tip_local)[:, [0, 1, 3]]  # pan, tilt, depth move the tip
         step = np.zeros(4)
