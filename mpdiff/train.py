@@ -115,8 +115,9 @@ def resolve_config(data: str, policy_name: str, preset: str = "cpu", task: str |
     policy_over = merge(policy_over, over)
     policy_over["dt"] = spec.dt
     cfg = policy_config(policy_name, obs_dim, action_dim, preset, _dotted(policy_over))
-    run = RunConfig(data=str(data), policy_name=policy_name, preset=preset, task=task, num_demos=num_demos,
-                    train=train_cfg, dataset=spec, policy=to_dict(cfg))
+    # absolute, so that `mpdiff train --resume` works from any folder
+    run = RunConfig(data=str(Path(data).resolve()), policy_name=policy_name, preset=preset, task=task,
+                    num_demos=num_demos, train=train_cfg, dataset=spec, policy=to_dict(cfg))
     return run, demos
 
 

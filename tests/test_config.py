@@ -37,6 +37,19 @@ def test_override_needs_key_and_value() -> None:
         parse_override("--net.d_model")
 
 
+def test_the_run_config_records_the_data_folder_as_an_absolute_path(tmp_path, monkeypatch) -> None:
+    # `mpdiff train --resume RUN` from another folder must find the demonstrations again
+    import os
+
+    from paths import OA
+
+    from mpdiff.train import resolve_config
+
+    monkeypatch.chdir(tmp_path)
+    cfg, _ = resolve_config(os.path.relpath(OA, tmp_path), "mpd", "tiny", task="oa", num_demos=2)
+    assert cfg.data == str(OA.resolve())
+
+
 @pytest.mark.parametrize("preset", ["paper", "cpu", "tiny"])
 @pytest.mark.parametrize("policy", ["mpd", "beso", "dp_t", "dp_c"])
 def test_obstacle_avoidance_presets_follow_the_authors(policy: str, preset: str) -> None:

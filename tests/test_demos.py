@@ -70,7 +70,7 @@ def test_rt_demos_thread_the_rope_and_train(tmp_path, capsys) -> None:
         eye = np.load(folder / "eyelet_center_pose.npz")["arr_0"]
         yaw = np.radians(eye[0, 3])
         normal = np.array([-np.sin(yaw), np.cos(yaw), 0.0])
-        passed = np.array([rope_passed(p, e[:3], normal) for p, e in zip(points, eye)])
+        passed = np.array([rope_passed(p, e[:3], normal) for p, e in zip(points, eye, strict=True)])
         assert np.flatnonzero(passed)[0] == len(passed) - SETTLE_STEPS["rt"] and passed[-SETTLE_STEPS["rt"]:].all()
     assert main(["train", "--data", str(out), "--policy", "beso", "--preset", "tiny", "--steps", "2",
                  "--out", str(tmp_path / "run"), "--no-progress", "--data.val_fraction=0"]) == 0
