@@ -29,6 +29,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from mpdiff.eval.metrics import success_interval
+from mpdiff.tasks import TASKS
 
 
 def tag(overrides: list[str]) -> str:
@@ -86,7 +87,7 @@ def line(seed: int, r: dict) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("task", choices=("btm", "rt", "oa"))
+    parser.add_argument("task", choices=tuple(TASKS))
     parser.add_argument("policy", choices=("mpd", "beso", "dp_t", "dp_c"))
     parser.add_argument("--data", required=True, help="demonstrations (oa: ../shared/data/obstacle_avoidance)")
     parser.add_argument("--seeds", type=int, default=3, help="training seeds F .. F+K-1")

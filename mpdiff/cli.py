@@ -8,9 +8,15 @@ import sys
 from pathlib import Path
 
 from mpdiff.errors import InputError
+from mpdiff.tasks import EXPERT_TASKS, TASKS
 
 POLICY_NAMES = ("mpd", "beso", "dp_t", "dp_c")
 PRESET_NAMES = ("paper", "cpu", "tiny")
+TASK_NAMES = tuple(TASKS)
+
+
+def _one_of(names: tuple[str, ...]) -> str:
+    return ", ".join(names[:-1]) + f" or {names[-1]}" if len(names) > 1 else names[0]
 
 
 class _Parser(argparse.ArgumentParser):
@@ -77,8 +83,9 @@ def _build_parser() -> argparse.ArgumentParser:
         epilog="examples:\n  mpdiff train --data ../shared/data/obstacle_avoidance --task oa --policy mpd --preset tiny"
                " --steps 200 --out runs/oa-mpd\n  mpdiff train --resume runs/oa-mpd")
     tr.add_argument("--data", metavar="DIR", help="folder of demonstration folders")
-    tr.add_argument("--task", default=None, metavar="TASK",
-                    help="dataset description preset (oa), used when DIR has no dataset.yaml")
+    tr.add_argument("--task", default=None, choices=TASK_NAMES, metavar="TASK",
+                    help=f"the task ({_one_of(TASK_NAMES)}): its dataset description when DIR has no dataset.yaml,"
+                         " its presets (presets/tasks.yaml) and, with train.eval_every > 0, its rollouts")
     tr.add_argument("--policy", default="mpd", choices=POLICY_NAMES, metavar="NAME",
                     help=f"one of {', '.join(POLICY_NAMES)}")
     tr.add_argument("--preset", default="cpu", choices=PRESET_NAMES, metavar="PRESET",
@@ -105,7 +112,8 @@ def _build_parser() -> argparse.ArgumentParser:
                     " strategies) and write one folder per successful demonstration, one .npz per key, plus a"
                     " dataset.yaml that mpdiff train reads. Failed episodes are retried with a new seed.",
         epilog="example:\n  mpdiff demos --task btm --num 150 --out data/btm --workers 2")
-    demos.add_argument("--task", required=True, choices=("btm", "rt"), metavar="TASK", help="task: btm or rt")
+    demos.add_argument("--task", required=True, choices=EXPERT_TASKS, metavar="TASK",
+                       help=f"a task with a scripted demonstrator: {_one_of(EXPERT_TASKS)}")
     demos.add_argument("--num", type=_positive_int, required=True, metavar="N", help="demonstrations to record")
     demos.add_argument("--out", required=True, metavar="DIR", help="new (or empty) folder for the demonstrations")
     demos.add_argument("--seed", type=int, default=0, metavar="S", help="demonstration i starts from reset seed S + i")
@@ -119,7 +127,9 @@ def _build_parser() -> argparse.ArgumentParser:
                     " windows for the given t_obs and t_pred.",
         epilog="example:\n  mpdiff info ../shared/data/obstacle_avoidance --task oa")
     info.add_argument("data", metavar="DIR", help="folder of demonstration folders")
-    info.add_argument("--task", default=None, metavar="TASK", help="dataset description preset, if no dataset.yaml")
+    info.add_argument("--task", default=None, choices=TASK_NAMES, metavar="TASK",
+                      help=f"the task ({_one_of(TASK_NAMES)}) whose dataset description to use if DIR has no"
+                           " dataset.yaml")
     info.add_argument("--t-obs", type=_positive_int, default=3, metavar="N", help="observation steps per window")
     info.add_argument("--t-pred", type=_positive_int, default=12, metavar="N", help="predicted steps per window")
     ev = sub.add_parser(
@@ -134,7 +144,7 @@ def _build_parser() -> argparse.ArgumentParser:
         epilog="examples:\n  mpdiff eval runs/btm-mpd --task btm --episodes 100 --workers 2\n"
                "  mpdiff eval runs/btm-mpd --task btm --control-hz 50 --video 3")
     ev.add_argument("run", metavar="RUN_DIR", help="training run directory")
-    ev.add_argument("--task", required=True, choices=("btm", "rt", "oa"), metavar="TASK", help="btm, rt or oa")
+    ev.add_argument("--task", required=True, choices=TASK_NAMES, metavar="TASK", help=_one_of(TASK_NAMES))
     ev.add_argument("--episodes", type=_positive_int, default=50, metavar="N", help="episodes (reset seeds S + i)")
     ev.add_argument("--reset-seed", type=int, default=1000, metavar="S",
                     help="episode i resets with seed S + i, recorded in the result. Demonstrations (mpdiff demos"
@@ -164,7 +174,7 @@ def _build_parser() -> argparse.ArgumentParser:
                     " and their ratio to those of --relative-to (default: DIR itself).",
         epilog="example:\n  mpdiff eval-demos data/btm --task btm --relative-to data/btm-experts")
     ed.add_argument("data", metavar="DIR", help="folder of demonstration folders")
-    ed.add_argument("--task", required=True, choices=("btm", "rt", "oa"), metavar="TASK", help="btm, rt or oa")
+    ed.add_argument("--task", required=True, choices=TASK_NAMES, metavar="TASK", help=_one_of(TASK_NAMES))
     ed.add_argument("--relative-to", default=None, metavar="DIR", help="reference demonstrations (default: DIR)")
     ed.add_argument("--t-act", type=_positive_int, default=None, metavar="N",
                     help="also measure the velocity jump every N steps (to compare with rollouts' chunk joins)")
@@ -191,7 +201,8 @@ def _build_parser() -> argparse.ArgumentParser:
                     " interrupted quickstart continues where it stopped.",
         epilog="example:\n  mpdiff quickstart --out quickstart")
     qs.add_argument("--out", default="quickstart", metavar="DIR", help="folder for data, run and report")
-    qs.add_argument("--task", default="btm", choices=("btm", "rt"), metavar="TASK", help="btm or rt")
+    qs.add_argument("--task", default="btm", choices=EXPERT_TASKS, metavar="TASK",
+                    help=f"a task with a scripted demonstrator: {_one_of(EXPERT_TASKS)}")
     qs.add_argument("--policy", default="mpd", choices=POLICY_NAMES, metavar="NAME", help="policy to train")
     qs.add_argument("--demos", type=_positive_int, default=100, metavar="N", help="demonstrations to record")
     qs.add_argument("--steps", type=_positive_int, default=None, metavar="N",

@@ -5,8 +5,8 @@ import numpy as np
 from mpdiff.cli import main
 from mpdiff.envs.btm import TARGET_RADIUS_MM, BimanualTissueManipulationEnv
 from mpdiff.envs.experts.btm import V_MAX, BTMExpert
-from mpdiff.envs.record import SETTLE_STEPS
 from mpdiff.envs.rt import rope_passed
+from mpdiff.tasks import TASKS
 
 
 def test_expert_succeeds_within_human_velocity_limits() -> None:
@@ -44,14 +44,14 @@ def test_demos_command_writes_a_dataset_that_info_and_train_accept(tmp_path, cap
                  "--out", str(run), "--no-progress", "--data.val_fraction=0"]) == 0
     assert (run / "checkpoints" / "last" / "weights.safetensors").exists()
     assert main(["demos", "--task", "btm", "--num", "1", "--out", str(out), "--no-progress"]) == 2  # not empty
-    # The expert goes on for SETTLE_STEPS after the first success: the last rows lie inside the 3 mm test, not on
+    # The expert goes on for its settle_steps after the first success: the last rows lie inside the 3 mm test, not on
     # its edge, and the dataset description pads the windows at both ends.
     markers = np.load(folders[0] / "marker_positions.npz")["arr_0"]
     targets = np.load(folders[0] / "target_positions.npz")["arr_0"]
     distance = np.maximum(np.linalg.norm(markers[:, :2] - targets[:, :2], axis=1),
                           np.linalg.norm(markers[:, 2:] - targets[:, 2:], axis=1))
     inside = np.flatnonzero(distance < TARGET_RADIUS_MM)
-    assert inside[0] == len(distance) - SETTLE_STEPS["btm"] and distance[-1] < 0.8 * TARGET_RADIUS_MM
+    assert inside[0] == len(distance) - TASKS["btm"].settle_steps and distance[-1] < 0.8 * TARGET_RADIUS_MM
     spec = (out / "dataset.yaml").read_text()
     assert "pad_start: 2" in spec and "pad_end: 11" in spec
 
@@ -63,7 +63,7 @@ def test_rt_demos_thread_the_rope_and_train(tmp_path, capsys) -> None:
     folders = sorted(p for p in out.iterdir() if p.is_dir())
     points = np.load(folders[0] / "rope_tracking_points.npz")["arr_0"]
     assert points.shape[1] == 48  # 16 rope points, tip first
-    # The expert keeps pushing for SETTLE_STEPS after the rope first passes, and it stays through the ring: a
+    # The expert keeps pushing for its settle_steps after the rope first passes, and it stays through the ring: a
     # demonstration that ended at the first passing step taught the policy to stall at the ring.
     for folder in folders:
         points = np.load(folder / "rope_tracking_points.npz")["arr_0"].reshape(-1, 16, 3)
@@ -71,6 +71,7 @@ def test_rt_demos_thread_the_rope_and_train(tmp_path, capsys) -> None:
         yaw = np.radians(eye[0, 3])
         normal = np.array([-np.sin(yaw), np.cos(yaw), 0.0])
         passed = np.array([rope_passed(p, e[:3], normal) for p, e in zip(points, eye, strict=True)])
-        assert np.flatnonzero(passed)[0] == len(passed) - SETTLE_STEPS["rt"] and passed[-SETTLE_STEPS["rt"]:].all()
+        settle = TASKS["rt"].settle_steps
+        assert np.flatnonzero(passed)[0] == len(passed) - settle and passed[-settle:].all()
     assert main(["train", "--data", str(out), "--policy", "beso", "--preset", "tiny", "--steps", "2",
                  "--out", str(tmp_path / "run"), "--no-progress", "--data.val_fraction=0"]) == 0

@@ -23,8 +23,8 @@ from mpdiff.eval.evaluate import evaluate, evaluate_demos
 from mpdiff.eval.measure import episode_metrics, linear_stream, relative_to, stream_metrics, summarise
 from mpdiff.eval.report import write_report
 from mpdiff.eval.rollout import RESET_SEED, RolloutConfig, rollout
-from mpdiff.eval.tasks import task_view
 from mpdiff.policies.base import PolicyConfig
+from mpdiff.tasks import task_view
 
 
 class ReplayAgent:

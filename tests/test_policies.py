@@ -180,6 +180,22 @@ def test_causal_attention_hides_later_action_tokens_and_bidirectional_does_not(c
     assert torch.equal(*first) == causal
 
 
+def test_mpd_flat_readout_maps_every_action_token_linearly_to_the_parameters() -> None:
+    # readout "flat": one linear map of all H final tokens (after LayerNorm), so every token has a direct path
+    # to the ProDMP parameters; "last" reads only the final token.
+    policy = mpdiff.make_policy("mpd", obs_dim=3, action_dim=2, preset="tiny", overrides={"readout": "flat"}).eval()
+    net = policy.net
+    assert net.head.in_features == 12 * net.ln_f.normalized_shape[0]  # t_pred tokens of width E
+    x, c_noise, obs = torch.randn(2, 12, 2), torch.rand(2), torch.randn(2, 3, 3)
+    features = {}
+    net.ln_f.register_forward_hook(lambda _m, _i, out: features.setdefault("h", out))
+    params = net(x, c_noise, obs)
+    assert params.shape == (2, policy.prodmp.num_params)
+    torch.testing.assert_close(params, features["h"].flatten(1) @ net.head.weight.T)
+    with pytest.raises(ValueError, match="readout must be 'last' or 'flat'"):
+        mpdiff.make_policy("mpd", obs_dim=3, action_dim=2, preset="tiny", overrides={"readout": "all"})
+
+
 @pytest.mark.parametrize("name", ["mpd", "beso", "dp_t"])
 def test_conditions_computed_for_all_levels_at_once_give_the_same_network_output(name: str) -> None:
     # In eval mode the batched conditions also take the absorbed inference form of the cross-attention.

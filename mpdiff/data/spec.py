@@ -1,7 +1,7 @@
 """What a dataset holds and how a policy sees it: observation and action keys, dt, normalisation.
 
-A description comes from a task preset (`mpdiff/presets/datasets.yaml`, e.g. `--task oa`) or from a
-`dataset.yaml` beside the demonstrations (which wins), with the same fields as `DatasetSpec`.
+A description comes from the task registry (`mpdiff.tasks`, e.g. `--task oa`) or from a `dataset.yaml` beside
+the demonstrations (which wins), with the same fields as `DatasetSpec`.
 """
 
 from __future__ import annotations
@@ -11,8 +11,9 @@ from pathlib import Path
 
 import yaml
 
-from mpdiff.config import from_dict, load_preset
+from mpdiff.config import from_dict
 from mpdiff.errors import InputError
+from mpdiff.tasks import TASKS
 
 NORMALIZATIONS = ("minmax", "standard")
 
@@ -63,12 +64,11 @@ class DatasetSpec:
 
 
 def load_spec(data_dir: Path, task: str | None) -> DatasetSpec:
-    """`data_dir/dataset.yaml` when present, else the preset of `task`. Raises InputError when neither exists."""
+    """`data_dir/dataset.yaml` when present, else the dataset description of `task` in the registry. Raises
+    InputError when neither exists."""
     path = Path(data_dir) / "dataset.yaml"
-    presets = load_preset("datasets.yaml")
-    known = sorted(set(presets) | set(load_preset("tasks.yaml")))
-    if task is not None and task not in known:
-        raise InputError(f"--task: unknown task {task!r}; known: {', '.join(known)}")
+    if task is not None and task not in TASKS:
+        raise InputError(f"--task: unknown task {task!r}; known: {', '.join(TASKS)}")
     if path.exists():
         try:
             values = yaml.safe_load(path.read_text()) or {}
@@ -80,7 +80,7 @@ def load_spec(data_dir: Path, task: str | None) -> DatasetSpec:
             return from_dict(DatasetSpec, values)
         except InputError as e:
             raise InputError(f"{path}: {e}") from e
-    if task not in presets:
-        raise InputError(f"{data_dir}: no dataset.yaml here; pass --task ({', '.join(presets)}) to describe the data"
+    if task is None:
+        raise InputError(f"{data_dir}: no dataset.yaml here; pass --task ({', '.join(TASKS)}) to describe the data"
                          " or record the data with mpdiff demos, which writes one")
-    return from_dict(DatasetSpec, presets[task])
+    return from_dict(DatasetSpec, TASKS[task].dataset_spec())

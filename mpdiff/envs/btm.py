@@ -61,6 +61,7 @@ import numpy as np
 
 from mpdiff.envs.base import Offscreen, advance, check_path, check_render_mode, point_on_path
 from mpdiff.envs.kinematics import apply_limits, tool_pose, tool_tip
+from mpdiff.tasks import TASKS
 
 THETA_DEG = math.degrees(math.atan2(80.0, 60.0))  # the sheet diagonal, 53.13 deg
 RCMS = {"left": np.array([-144.0, 108.0, 0.0, -90.0, -THETA_DEG, 0.0]),
@@ -68,7 +69,7 @@ RCMS = {"left": np.array([-144.0, 108.0, 0.0, -90.0, -THETA_DEG, 0.0]),
 PD_LOW, PD_HIGH = np.array([-45.0, -156.0]), np.array([45.0, 0.0])
 START_PD = np.array([0.0, -130.0])
 TARGET_RADIUS_MM = 3.0
-CONTROL_DT = 0.1  # s
+CONTROL_DT = TASKS["btm"].dt  # s
 TIMESTEP = 0.004  # s; 25 physics steps per control step
 SETTLE_STEPS = 50
 NX, NY = 9, 7  # flex vertices along x and y: 10 mm spacing

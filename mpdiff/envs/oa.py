@@ -85,12 +85,13 @@ import mujoco
 import numpy as np
 
 from mpdiff.envs.base import Offscreen, advance, check_path, check_render_mode, point_on_path
+from mpdiff.tasks import TASKS
 
 WORKSPACE_LOW = np.array([0.293, -0.3])  # m, the reference's workspace_limits (x, y); actions are clipped to it
 WORKSPACE_HIGH = np.array([0.707, 0.38])
 START = np.array([0.525, -0.28])  # m, XArm7 init_eef_pos
 EEF_Z = 0.12  # m, the fixed IK target height
-CONTROL_DT = 1 / 30  # s
+CONTROL_DT = TASKS["oa"].dt  # s
 SUBSTEPS = 30  # physics steps per control step (the reference: 33 steps of 1 ms)
 TIMESTEP = CONTROL_DT / SUBSTEPS  # s
 # name: (x, y, radius) in m. ObstacleAvoidanceScene: origin (0.5, -0.1), row offsets (0.075, 0.18);

@@ -19,77 +19,32 @@ from tqdm import tqdm
 
 from mpdiff.errors import InputError
 from mpdiff.io import write_bytes_atomic
+from mpdiff.tasks import EXPERT_TASKS, TASKS, Task
 
-TASKS = ("btm", "rt")
 RETRY_SEED_OFFSET = 1_000_003  # attempt a of episode i uses seed + i + a * offset
 MAX_ATTEMPTS = 5
-
-# pad_start t_obs - 1 and pad_end t_pred - 1 (for the default t_obs 3, t_pred 12), as Diffusion Policy's sampler
-# pads: a rollout starts with t_obs copies of the first observation, and the expert's episodes end at success, so
-# without the end padding the last 11 states of every demonstration (a third of a BTM episode) are never a
-# window's current state. On BTM (MPD, cpu, seed 0, 100 held-out episodes) success rose from 71 to 84 % with it,
-# and to 93 % re-planning after 6 steps (59 % without it); docs/experiments/learning.md.
-DATASETS = {
-    "btm": {
-        "dt": 0.1,
-        "obs_keys": ["left_pd_state", "right_pd_state", "left_pd_velocity", "right_pd_velocity",
-                     "target_positions_in_image", "marker_positions_in_image"],
-        "action_key": "action",
-        "velocities": {"left_pd_velocity": "left_pd_state", "right_pd_velocity": "right_pd_state"},
-        "normalization": "minmax",
-        "pad_start": 2,
-        "pad_end": 11,
-        "val_fraction": 0.1,
-    },
-    "rt": {
-        "dt": 0.1,
-        "obs_keys": ["gripper_tpsd_state", "gripper_tpsd_velocity", "eyelet_center_pose",
-                     "rope_tracking_points_normalized"],
-        "action_key": "action",
-        "velocities": {"gripper_tpsd_velocity": "gripper_tpsd_state"},
-        "normalization": "minmax",
-        "pad_start": 2,
-        "pad_end": 11,
-        "val_fraction": 0.1,
-    },
-}
-MAX_STEPS = {"btm": 150, "rt": 250}
-# Expert steps recorded after the first success step. BTM's test (both markers within 3 mm) ends an episode the
-# moment it passes, so a demonstration would end on the threshold and a policy that learns to hold still there
-# stalls just outside it; the expert keeps converging for these steps, and the demonstration must still succeed
-# at its end.
-SETTLE_STEPS = {"btm": 5, "rt": 5}
 
 
 def record_episode(task: str, seed: int, images: bool = False,
                    settle: int | None = None) -> tuple[dict[str, np.ndarray] | None, dict]:
     """One expert episode from reset seed `seed`: the arrays to store (None if it failed) and a summary.
 
-    `settle`: expert steps recorded after the first success (default SETTLE_STEPS[task]; 0 stops where the
-    environment's episode ends)."""
-    if task not in TASKS:
-        raise InputError(f"--task: demonstrations exist for {', '.join(TASKS)}, not {task!r}")
-    if task == "btm":
-        from mpdiff.envs.btm import BimanualTissueManipulationEnv as Env
-        from mpdiff.envs.experts.btm import BTMExpert as Expert
-    else:
-        from mpdiff.envs.experts.rt import RTExpert as Expert
-        from mpdiff.envs.rt import RopeThreadingEnv as Env
-    env = Env(render_mode="rgb_array" if images else None)
+    `settle`: expert steps recorded after the first success (default: the task's `settle_steps`; 0 stops where
+    the environment's episode ends)."""
+    spec = _expert_task(task)
+    env = spec.env_class()(render_mode="rgb_array" if images else None)
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
-    expert = Expert(env, rng)
+    expert = spec.expert_class()(env, rng)
     rows: dict[str, list] = {}
     info = {"is_success": False}
-    settle, succeeded_at = SETTLE_STEPS[task] if settle is None else settle, None
-    for step in range(MAX_STEPS[task] + settle):
+    settle, succeeded_at = spec.settle_steps if settle is None else settle, None
+    for step in range(spec.max_steps + settle):
         action = expert.act(obs)
-        row = {**obs, "action": action, "time": np.array(step * 0.1)}
-        if task == "btm":
-            row |= {"left_pd_state_action": action[:2], "right_pd_state_action": action[2:],
-                    "tissue_velocities": env.node_velocities()}
-        else:
-            row["gripper_tpsd_state_action"] = action
+        row = {**obs, "action": action, "time": np.array(step * spec.dt)}
+        row |= {name: action[a:b] for name, (a, b) in spec.action_aliases.items()}
+        if spec.extras is not None:
+            row |= spec.extras(env)
         if images:
             row["rgb"] = env.render()
         for key, value in row.items():
@@ -101,13 +56,19 @@ def record_episode(task: str, seed: int, images: bool = False,
             break
         if succeeded_at is not None and step - succeeded_at >= settle:
             break
-        if succeeded_at is None and step + 1 >= MAX_STEPS[task]:
+        if succeeded_at is None and step + 1 >= spec.max_steps:
             break
     env.close()
     summary = {"seed": seed, "steps": step + 1, "success": bool(info["is_success"]), "strategy": expert.style.strategy}
     if not info["is_success"]:
         return None, summary
     return {k: np.stack(v) for k, v in rows.items()}, summary
+
+
+def _expert_task(task: str) -> Task:
+    if task not in EXPERT_TASKS:
+        raise InputError(f"--task: demonstrations exist for {', '.join(EXPERT_TASKS)}, not {task!r}")
+    return TASKS[task]
 
 
 def _record_with_retries(args: tuple[str, int, int, bool]) -> tuple[int, dict | None, list[dict]]:
@@ -140,8 +101,7 @@ def record_demos(task: str, num: int, out: Path, seed: int = 0, workers: int = 1
 
     Episode i starts from reset seed seed + i; a failed episode is retried with another seed (up to 5 times)
     and counted. Returns a summary: successes, failures, strategies, steps."""
-    if task not in TASKS:
-        raise InputError(f"--task: demonstrations exist for {', '.join(TASKS)}, not {task!r}")
+    spec = _expert_task(task)
     if num < 1:
         raise InputError(f"--num: must be >= 1, got {num}")
     out = Path(out)
@@ -162,7 +122,7 @@ def record_demos(task: str, num: int, out: Path, seed: int = 0, workers: int = 1
                 write_demo(out / f"demo_{index:04d}", arrays)
             bar.update(1)
     bar.close()
-    write_bytes_atomic(out / "dataset.yaml", yaml.safe_dump(DATASETS[task], sort_keys=False).encode())
+    write_bytes_atomic(out / "dataset.yaml", yaml.safe_dump(spec.dataset_spec(), sort_keys=False).encode())
     ok = [a for a in attempts if a["success"]]
     summary = {"task": task, "demos": len(ok), "failed_attempts": len(attempts) - len(ok), "missing": missing,
                "success_rate": len(ok) / max(1, len(attempts)),

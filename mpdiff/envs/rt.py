@@ -43,6 +43,7 @@ import numpy as np
 
 from mpdiff.envs.base import Offscreen, advance, check_path, check_render_mode, point_on_path
 from mpdiff.envs.kinematics import apply_limits, tool_pose
+from mpdiff.tasks import TASKS
 
 RCM = np.array([100.0, 0.0, 100.0, 0.0, 180.0, 0.0])  # shaft pointing straight down
 START_PTSD = np.array([0.0, 0.0, 180.0, 50.0])
@@ -56,7 +57,7 @@ RING_RADIUS_MM, RING_TUBE_MM, PASS_RADIUS_MM = 3.85, 1.0, 4.0  # free aperture 7
 ROPE_POINTS, ROPE_SPACING_MM = 16, 2.0
 MIN_POINTS_THROUGH = 4  # (smallest index + 1) / 100 >= 0.05 with the reference's 100 points: 0 .. 3 through
 POINT_BOUNDS = np.array([[30.06, -29.05, 3.84], [113.36, 49.27, 55.05]])  # reference §3.3, mm
-CONTROL_DT, TIMESTEP, SETTLE_STEPS = 0.1, 0.004, 10
+CONTROL_DT, TIMESTEP, SETTLE_STEPS = TASKS["rt"].dt, 0.004, 10
 
 XML = f"""
 <mujoco model="rope_threading">

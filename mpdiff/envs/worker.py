@@ -16,9 +16,6 @@ from collections.abc import Callable
 
 import numpy as np
 
-INFO_KEYS = ("is_success", "diverged", "distances_mm", "tip_distance_mm", "mode", "contact")
-
-
 
 def _make_env(task: str, render: bool):  # noqa: ANN202
     import mpdiff.envs as envs
@@ -26,14 +23,15 @@ def _make_env(task: str, render: bool):  # noqa: ANN202
     return envs.make(task, render_mode="rgb_array" if render else None)
 
 
-def _extras(env) -> dict[str, np.ndarray]:  # noqa: ANN001
-    """What the recorder stores beside the observation at the same moment (BTM: node velocities)."""
-    inner = env.unwrapped
-    return {"tissue_velocities": inner.node_velocities()} if hasattr(inner, "node_velocities") else {}
-
-
 def worker_main(conn, task: str, render: bool, make_env: Callable | None = None) -> None:  # noqa: ANN001
     """Serve reset and chunk requests on `conn` until told to close. Errors are sent back, never raised."""
+    from mpdiff.tasks import get_task
+
+    spec = get_task(task)
+
+    def extras() -> dict[str, np.ndarray]:  # what the recorder stores beside the observation (BTM: velocities)
+        return spec.extras(env) if spec.extras is not None else {}
+
     env = None
     try:
         env = (make_env or _make_env)(task, render)
@@ -45,7 +43,7 @@ def worker_main(conn, task: str, render: bool, make_env: Callable | None = None)
                     break
                 if msg[0] == "reset":
                     obs, _ = env.reset(seed=msg[1])
-                    conn.send(("ok", obs | _extras(env), env.render() if render else None))
+                    conn.send(("ok", obs | extras(), env.render() if render else None))
                 elif msg[0] == "steps":
                     actions, paths = msg[1], msg[2]
                     out = []
@@ -53,8 +51,8 @@ def worker_main(conn, task: str, render: bool, make_env: Callable | None = None)
                         if paths is not None:
                             env.unwrapped.set_path(paths[j])
                         obs, _, terminated, truncated, info = env.step(action)
-                        info = {k: info[k] for k in INFO_KEYS if k in info}
-                        out.append((obs | _extras(env), info, terminated or truncated,
+                        info = {k: info[k] for k in spec.info_keys}
+                        out.append((obs | extras(), info, terminated or truncated,
                                     env.render() if render else None))
                         if terminated or truncated:
                             break

@@ -28,9 +28,9 @@ from mpdiff.eval.latency import time_calls
 from mpdiff.eval.measure import demo_record, episode_metrics, relative_to, stream_metrics, summarise
 from mpdiff.eval.metrics import MODES_OA, mode_entropy, success_interval
 from mpdiff.eval.rollout import Episode, RolloutConfig, rollout, setpoints_per_step
-from mpdiff.eval.tasks import TaskView, task_view
 from mpdiff.io import write_bytes_atomic, write_json_atomic
 from mpdiff.runtime import machine_info
+from mpdiff.tasks import TaskView, task_view
 
 
 def git_commit() -> tuple[str | None, bool | None]:
@@ -44,20 +44,6 @@ def git_commit() -> tuple[str | None, bool | None]:
         return head, bool(dirty)
     except (OSError, subprocess.SubprocessError):
         return None, None
-
-
-def task_results(infos: list[dict]) -> dict:
-    """Task-specific numbers of one episode from its per-step infos (whatever the env reports)."""
-    out: dict = {}
-    if infos and "distances_mm" in infos[0]:  # BTM: the worse marker's distance to its target
-        worst = [float(np.max(i["distances_mm"])) for i in infos]
-        out |= {"final_distance_mm": worst[-1], "closest_distance_mm": min(worst)}
-    if infos and "tip_distance_mm" in infos[0]:  # RT: rope tip to the eyelet
-        tips = [float(i["tip_distance_mm"]) for i in infos]
-        out |= {"final_tip_distance_mm": tips[-1], "closest_tip_distance_mm": min(tips)}
-    if infos and "mode" in infos[-1]:  # OA: the pass mode, -1 when the rows were not all passed
-        out |= {"mode": int(infos[-1]["mode"]), "contact": bool(infos[-1].get("contact", False))}
-    return out
 
 
 def mode_summary(records: list[dict]) -> dict:
@@ -153,7 +139,7 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
                   "steps": ep.steps, "chunks": ep.chunks}
         arrays = ep.arrays()
         if ep.steps >= 1:
-            record |= task_results(ep.infos)
+            record |= view.results(ep.infos)
             paths[f"ep_{ep.index:04d}"] = view.tips(arrays)
         if ep.failure is None and ep.steps >= 1:
             record["metrics"] = episode_metrics(arrays, view, t_act)

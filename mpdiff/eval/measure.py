@@ -16,7 +16,7 @@ from mpdiff.eval.metrics import (
     path_length,
     true_jerk,
 )
-from mpdiff.eval.tasks import TaskView
+from mpdiff.tasks import TaskView
 
 # Motion metrics that are also reported relative to the demonstrations (the paper's bar chart and more).
 MOTION = ("episode_length", "path_length", "instrument_acceleration", "instrument_energy", "instrument_jerk",

@@ -26,7 +26,7 @@ from tqdm import tqdm
 from mpdiff.agent import Agent
 from mpdiff.envs.worker import Worker
 from mpdiff.errors import InputError
-from mpdiff.eval.tasks import TaskView, task_view
+from mpdiff.tasks import TaskView, task_view
 
 RESET_SEED = 1000  # by default episode i resets with seed RESET_SEED + i (design.md §5)
 

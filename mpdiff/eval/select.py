@@ -15,9 +15,10 @@ import time
 from mpdiff.agent import Agent
 from mpdiff.data.normalize import Normalizer
 from mpdiff.data.spec import DatasetSpec
-from mpdiff.eval.evaluate import mode_summary, task_results
+from mpdiff.eval.evaluate import mode_summary
 from mpdiff.eval.rollout import RolloutConfig, rollout
 from mpdiff.policies.base import Policy
+from mpdiff.tasks import task_view
 from mpdiff.train import EvalHook
 
 SELECT_SEED = 1_000_000
@@ -53,7 +54,8 @@ def rollout_hook(task: str, spec: DatasetSpec, *, episodes: int, workers: int, s
         done = rollout(agent, cfg, progress=False)
         successes = sum(ep.success for ep in done)
         out: dict = {"success_rate": successes / episodes, "successes": successes, "episodes": episodes}
-        modes = mode_summary([task_results(ep.infos) | {"success": ep.success} for ep in done])
+        view = task_view(task)
+        modes = mode_summary([view.results(ep.infos) | {"success": ep.success} for ep in done])
         out |= {k: modes[k] for k in ("mode_entropy", "distinct_modes") if k in modes}
         return {"score": selection_score(successes, episodes, modes.get("mode_entropy"), min_entropy), **out,
                 "wall_s": time.perf_counter() - start}

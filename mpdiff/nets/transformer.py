@@ -4,7 +4,8 @@ A pre-LN transformer decoder over the (noisy) action steps, conditioned by cross
 1 + t_obs tokens: the noise-level embedding, then one token per observation step. Self-attention is causal (the
 authors') or, with `causal: false`, bidirectional. With `memory_mask` (the predict-past baselines) action token i
 sees condition token j only if i >= j - 1. The readout is either a linear head on every token (BESO, DP-T) or,
-for MPD, LayerNorm and a bias-free linear map of the last token to the ProDMP parameters.
+for MPD, LayerNorm and a bias-free linear map of the last token (the authors') or of all tokens, flattened, to the
+ProDMP parameters.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from torch import Tensor, nn
 
 from mpdiff.nets.embeddings import SigmaEmbedding
 
+READOUTS = ("all", "last", "flat")
 Cond = list[tuple[Tensor, ...]]  # per decoder layer: the condition memory's keys and values (or absorbed form)
 
 
@@ -151,8 +153,9 @@ class CausalTransformer(nn.Module):
         t_obs: observation tokens.
         horizon: action tokens H (t_pred, or t_obs - 1 + t_pred when predicting the past).
         output_dim: features of the readout (D per token, or P for the last-token readout).
-        readout: "all" (LayerNorm + Linear with bias on every token) or "last" (LayerNorm + bias-free Linear on
-            the last token, left at torch's default init as in the reference, §2.1).
+        readout: "all" (LayerNorm + Linear with bias on every token), "last" (LayerNorm + bias-free Linear on
+            the last token, left at torch's default init as in the reference, §2.1) or "flat" (LayerNorm on every
+            token + one bias-free Linear of the H tokens, concatenated, to output_dim; default init).
         memory_mask: restrict action token i to condition tokens j <= i + 1 (§4.1).
     """
 
@@ -168,8 +171,8 @@ class CausalTransformer(nn.Module):
         memory_mask: bool = False,
     ) -> None:
         super().__init__()
-        if readout not in ("all", "last"):
-            raise ValueError(f"readout must be 'all' or 'last', got {readout!r}")
+        if readout not in READOUTS:
+            raise ValueError(f"readout must be one of {READOUTS}, got {readout!r}")
         E = cfg.d_model
         self.readout, self.horizon, self.t_obs = readout, horizon, t_obs
         self.sigma_emb = SigmaEmbedding(E, cfg.sigma_factor * E, E)
@@ -194,7 +197,7 @@ class CausalTransformer(nn.Module):
         self.apply(_init_weights)
         nn.init.normal_(self.cond_pos, std=0.02)
         nn.init.normal_(self.action_pos, std=0.02)
-        self.head = nn.Linear(E, output_dim, bias=readout == "all")
+        self.head = nn.Linear(E * (horizon if readout == "flat" else 1), output_dim, bias=readout == "all")
         if readout == "all":
             _init_weights(self.head)
 
@@ -212,7 +215,7 @@ class CausalTransformer(nn.Module):
 
     def forward(self, x: Tensor, c_noise: Tensor, obs: Tensor, *, cond: Cond | None = None) -> Tensor:
         """x (B, H, D) scaled noisy actions, c_noise (B,), obs (B, t_obs, cond_dim) ->
-        (B, H, output_dim) for readout "all", (B, output_dim) for "last". `cond` (from `condition`) replaces
+        (B, H, output_dim) for readout "all", (B, output_dim) for "last" and "flat". `cond` (from `condition`) replaces
         c_noise and obs when given."""
         if cond is None:
             cond = self.condition(c_noise, obs)
@@ -223,6 +226,8 @@ class CausalTransformer(nn.Module):
             h = block(h, kv, self.memory_mask, last_only=self.readout == "last" and i == last)
         if self.readout == "last":
             return self.head(self.ln_f(h[:, -1]))  # (B, 1, E) -> (B, P)
+        if self.readout == "flat":
+            return self.head(self.ln_f(h).flatten(1))  # (B, H E) -> (B, P)
         return self.head(self.ln_f(h))
 
 

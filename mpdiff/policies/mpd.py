@@ -87,11 +87,14 @@ class MPDConfig(PolicyConfig):
     mlp: MLPConfig = field(default_factory=MLPConfig)
     unet: UNetConfig = field(default_factory=UNetConfig)
     condition_on_init: bool = False  # also give the network init_pos and init_vel * dt (the ProDMP's start)
+    readout: str = "last"  # transformer: the last token (the authors') or "flat" (all tokens) -> ProDMP parameters
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.backbone not in BACKBONES:
             raise ValueError(f"backbone must be one of {BACKBONES}, got {self.backbone!r}")
+        if self.readout not in ("last", "flat"):
+            raise ValueError(f"readout must be 'last' or 'flat', got {self.readout!r}")
         if self.predict_past:
             raise ValueError("predict_past is not supported by mpd: the ProDMP starts at the previous action")
 
@@ -120,7 +123,7 @@ class MPDPolicy(Policy):
             self.net = UNetReadout(c.unet, c.action_dim, cond_dim, c.t_obs, c.t_pred, self.prodmp.num_params)
         else:
             self.net = CausalTransformer(c.net, c.action_dim, cond_dim, c.t_obs, c.t_pred, self.prodmp.num_params,
-                                         readout="last")
+                                         readout=c.readout)
 
     def denoise(self, x: Tensor, sigma: Tensor, state: Tensor, init_pos: Tensor, init_vel: Tensor,
                 cond: Cond | None = None) -> tuple[Tensor, Tensor]:

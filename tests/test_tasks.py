@@ -1,0 +1,64 @@
+"""The task registry is the one home of each task's facts: gymnasium, the command line and the envs agree with it."""
+
+import argparse
+
+import gymnasium
+import pytest
+
+import mpdiff.envs
+from mpdiff.cli import _build_parser
+from mpdiff.data.spec import DatasetSpec, load_spec
+from mpdiff.tasks import EXPERT_TASKS, TASKS, Task, task_view
+
+
+def test_every_registered_mpdiff_env_is_a_task_with_its_time_limit() -> None:
+    assert mpdiff.envs.TASKS is TASKS
+    registered = {k: v for k, v in gymnasium.registry.items() if k.startswith("mpdiff/")}
+    assert set(registered) == {t.env_id for t in TASKS.values()}
+    for task in TASKS.values():
+        assert isinstance(task, Task) and task.name in TASKS
+        spec = registered[task.env_id]
+        assert spec.max_episode_steps == task.max_steps and spec.entry_point == task.entry_point
+        assert mpdiff.envs.make(task.name).spec.max_episode_steps == task.max_steps
+
+
+def _task_choices(parser: argparse.ArgumentParser) -> dict[str, tuple]:
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    out = {}
+    for name, command in sub.choices.items():
+        for action in command._actions:
+            if "--task" in action.option_strings:
+                out[name] = tuple(action.choices)
+    return out
+
+
+def test_every_task_option_of_the_command_line_lists_the_registry() -> None:
+    choices = _task_choices(_build_parser())
+    assert set(choices) == {"train", "info", "eval", "eval-demos", "demos", "quickstart"}
+    for command, names in choices.items():
+        # recording needs a scripted demonstrator
+        assert names == (EXPERT_TASKS if command in ("demos", "quickstart") else tuple(TASKS)), command
+    assert set(EXPERT_TASKS) == {n for n, t in TASKS.items() if t.expert is not None} and "oa" not in EXPERT_TASKS
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_the_env_the_metrics_and_the_dataset_read_one_dt(name: str, tmp_path) -> None:
+    task = TASKS[name]
+    module = __import__(task.entry_point.split(":")[0], fromlist=["CONTROL_DT"])
+    assert task.dt == module.CONTROL_DT
+    assert task_view(name).dt == task.dt
+    spec = load_spec(tmp_path, name)  # no dataset.yaml here: the registry's description
+    assert isinstance(spec, DatasetSpec) and spec.dt == task.dt and spec.action_key == task.dataset["action_key"]
+    env = task.env_class()()
+    obs, _ = env.reset(seed=0)
+    _, _, _, _, info = env.step(task.view().commanded(obs))
+    assert set(task.info_keys) <= set(info)  # the evaluation records these; a missing one fails the episode
+    assert task.view().results([info] * 2)  # the task's own numbers (distances, mode), read without sniffing
+    if task.extras is not None:
+        assert set(task.extras(env)) & set(task.view().needs)
+    env.close()
+
+
+def test_an_unknown_task_is_named_with_the_known_ones() -> None:
+    with pytest.raises(ValueError, match="unknown task 'glt'; known: btm, rt, oa"):
+        task_view("glt")
