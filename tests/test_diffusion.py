@@ -545,3 +545,74 @@ def test_clip_sample_bounds_the_output(n: int) -> None:
     ):
         assert clipped.abs().max().item() <= 1.0 + 1e-12
         assert unclipped.abs().max().item() > 3.0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The shared score denoiser (score.py): preconditioning, noise, loss and sampling around a network F
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def _ideal_network(scaling: str):
+    """F(c_in x, c_noise) that makes D the ideal denoiser of N(0, S_DATA^2) data, written from EDM's Table 1:
+    sigma = exp(4 c_noise), x = x_in sqrt(sigma^2 + sigma_d^2), F = (D* - c_skip x) / c_out."""
+
+    def network(x_in: torch.Tensor, c_noise: torch.Tensor) -> torch.Tensor:
+        sigma = append_dims((4 * c_noise).exp(), x_in.dim())
+        x = x_in * (sigma**2 + SIGMA_DATA**2).sqrt()
+        ideal = S_DATA**2 / (S_DATA**2 + sigma**2) * x
+        if scaling == "trajectory":  # c_skip 0, c_out 1
+            return ideal
+        c_skip = SIGMA_DATA**2 / (sigma**2 + SIGMA_DATA**2)
+        c_out = sigma * SIGMA_DATA / (sigma**2 + SIGMA_DATA**2).sqrt()
+        return (ideal - c_skip * x) / c_out
+
+    return network
+
+
+@pytest.mark.parametrize("scaling", ["edm", "trajectory"])
+def test_score_diffusion_denoises_with_the_preconditioning_and_samples_the_flow(scaling: str) -> None:
+    from mpdiff.diffusion.score import DiffusionConfig, ScoreDiffusion
+
+    diffusion = ScoreDiffusion(DiffusionConfig(sigma_min=0.002, sigma_max=2.0, num_steps=128, schedule="karras",
+                                               sampler="heun"), scaling)
+    x = torch.randn(64, 3, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    sigma = torch.linspace(0.01, 5.0, 64, dtype=torch.float64)
+    denoised = diffusion.denoise(_ideal_network(scaling), x, sigma)
+    ideal = S_DATA**2 / (S_DATA**2 + append_dims(sigma, 3) ** 2) * x
+    torch.testing.assert_close(denoised, ideal, rtol=1e-12, atol=1e-12)
+    # sampling: the probability-flow ODE of Gaussian data from sigma_max to 0 (see flow_error)
+    out = diffusion.sample(lambda x, s: diffusion.denoise(_ideal_network(scaling), x, s), (256, 1, 1),
+                           x, torch.Generator().manual_seed(1))
+    start = torch.randn(256, 1, 1, dtype=torch.float64, generator=torch.Generator().manual_seed(1)) * 2.0
+    exact = start * S_DATA / math.sqrt(S_DATA**2 + 2.0**2)
+    assert ((out - exact).abs().max() / exact.abs().max()).item() < 1e-3  # Heun, 128 steps (see flow_error)
+
+
+def test_score_diffusion_noise_and_per_sample_loss() -> None:
+    from mpdiff.diffusion.score import DiffusionConfig, ScoreDiffusion
+
+    config = DiffusionConfig(sigma_min=0.05, sigma_max=1.0, loc=-0.7, scale=0.5)
+    target = torch.randn(256, 12, 2, generator=torch.Generator().manual_seed(0))
+    x, sigma = ScoreDiffusion(config, "edm").add_noise(target, torch.Generator().manual_seed(3))
+    assert sigma.shape == (256,) and sigma.min() >= 0.05 and sigma.max() <= 1.0
+    again = torch.Generator().manual_seed(3)  # sigma first, then the noise, from one generator
+    expected_sigma = rand_log_logistic((256,), -0.7, 0.5, 0.05, 1.0, generator=again)
+    eps = torch.randn(target.shape, generator=again)
+    torch.testing.assert_close(sigma, expected_sigma)
+    torch.testing.assert_close(x, target + sigma[:, None, None] * eps)
+    denoised = target + 0.1 * torch.arange(256.0)[:, None, None] / 256  # sample b is off by 0.1 b / 256
+    plain = ScoreDiffusion(config, "edm").loss(denoised, target, sigma)
+    torch.testing.assert_close(plain, (0.1 * torch.arange(256.0) / 256) ** 2)
+    weighted = ScoreDiffusion(config, "edm", "edm").loss(denoised, target, sigma)
+    c_out = sigma * SIGMA_DATA / (sigma**2 + SIGMA_DATA**2).sqrt()
+    torch.testing.assert_close(weighted, plain / c_out**2)
+    with pytest.raises(ValueError, match="scaling must be one of"):
+        ScoreDiffusion(config, "karras")
+
+
+@pytest.mark.parametrize("name", ["euler", "heun", "dpmpp_2m"])
+def test_every_sampler_takes_a_generator(name: str) -> None:
+    x = torch.randn(3, 4, 2)
+    out = get_sampler(name)(lambda x, s: 0.5 * x, x, get_sigmas("exponential", 3, 0.05, 1.0),
+                            generator=torch.Generator().manual_seed(0))
+    assert out.shape == x.shape

@@ -5,7 +5,7 @@ import torch
 
 import mpdiff
 from mpdiff.data.toy import AMPLITUDE, bimodal_batch, mode_paths
-from mpdiff.nets.transformer import batched_conditions
+from mpdiff.nets.conditions import batched_conditions
 from mpdiff.policies.base import dense_times, interpolate_linear
 
 POLICIES = ["mpd", "beso", "dp_t", "dp_c"]

@@ -33,13 +33,21 @@ def karras_scalings(sigma: Tensor, sigma_data: float) -> tuple[Tensor, Tensor, T
     c_in = 1 / sqrt(sigma^2 + sigma_d^2), c_noise = ln(sigma) / 4. Used by BESO.
     """
     var = sigma**2 + sigma_data**2
-    return sigma_data**2 / var, sigma * sigma_data / var.sqrt(), var.rsqrt(), sigma.log() / 4
+    c_skip = sigma_data**2 / var
+    c_out = sigma * sigma_data / var.sqrt()
+    c_in = var.rsqrt()
+    c_noise = sigma.log() / 4
+    return c_skip, c_out, c_in, c_noise
 
 
 def trajectory_scalings(sigma: Tensor, sigma_data: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """MPD's preconditioning: c_skip = 0 and c_out = 1 (the decoded ProDMP is the estimate itself); c_in and
     c_noise as in `karras_scalings`."""
-    return torch.zeros_like(sigma), torch.ones_like(sigma), (sigma**2 + sigma_data**2).rsqrt(), sigma.log() / 4
+    c_skip = torch.zeros_like(sigma)
+    c_out = torch.ones_like(sigma)
+    c_in = (sigma**2 + sigma_data**2).rsqrt()
+    c_noise = sigma.log() / 4
+    return c_skip, c_out, c_in, c_noise
 
 
 # -- the training density of sigma (reference-mpd.md §3.1) -------------------------------------------------------
@@ -195,9 +203,11 @@ def sample_heun(
 
 
 @torch.no_grad()
-def sample_dpmpp_2m(denoise: Denoise, x: Tensor, sigmas: Tensor) -> Tensor:
+def sample_dpmpp_2m(denoise: Denoise, x: Tensor, sigmas: Tensor, *,
+                    generator: torch.Generator | None = None) -> Tensor:
     """DPM-Solver++(2M) (Lu et al. 2022, Alg. 2) in t = -ln sigma: a multistep exponential integrator that
-    extrapolates the denoised estimate linearly from the previous step. Shapes as in `sample_euler`."""
+    extrapolates the denoised estimate linearly from the previous step. Shapes as in `sample_euler`; it draws no
+    noise, so `generator` (taken like every sampler's) is unused."""
     levels = sigmas.tolist()
     old_denoised, h_last = None, None
     for sigma, sigma_next in zip(levels[:-1], levels[1:], strict=True):

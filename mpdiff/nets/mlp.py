@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from mpdiff.nets.conditions import Cond
 from mpdiff.nets.embeddings import SigmaEmbedding
-from mpdiff.nets.transformer import Cond
 
 
 @dataclass(frozen=True)

@@ -16,10 +16,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mpdiff.nets.conditions import Cond
 from mpdiff.nets.embeddings import SigmaEmbedding
 
 READOUTS = ("all", "last", "flat")
-Cond = list[tuple[Tensor, ...]]  # per decoder layer: the condition memory's keys and values (or absorbed form)
 
 
 @dataclass(frozen=True)
@@ -229,15 +229,6 @@ class CausalTransformer(nn.Module):
         if self.readout == "flat":
             return self.head(self.ln_f(h).flatten(1))  # (B, H E) -> (B, P)
         return self.head(self.ln_f(h))
-
-
-def batched_conditions(net: CausalTransformer, c_noise: Tensor, obs: Tensor) -> list[Cond]:
-    """`net.condition` for K noise levels c_noise (K,) and one observation batch (B, t_obs, cond_dim), in one
-    batched pass (each weight is read once, not K times). Returns K conditions for batch B."""
-    K, B = c_noise.shape[0], obs.shape[0]
-    both = net.condition(c_noise.repeat_interleave(B), obs.repeat(K, *([1] * (obs.dim() - 1))),  # K B rows
-                         absorbed=not net.training)
-    return [[tuple(t[i * B:(i + 1) * B] for t in layer) for layer in both] for i in range(K)]
 
 
 def _init_weights(module: nn.Module) -> None:

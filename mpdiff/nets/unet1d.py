@@ -13,8 +13,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mpdiff.nets.conditions import Cond
 from mpdiff.nets.embeddings import SigmaEmbedding
-from mpdiff.nets.transformer import Cond
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,6 @@ from torch import Tensor, nn
 
 from mpdiff.checks import check_tensor
 from mpdiff.nets.groups import decay_groups
-from mpdiff.nets.transformer import Cond, batched_conditions
 
 BATCH_KEYS = ("obs", "action", "init_pos", "init_vel")
 
@@ -103,13 +102,6 @@ def interpolate_linear(chunk: Tensor, init_pos: Tensor, dt: float, times: Tensor
     lo = pos.floor().long().clamp(max=chunk.shape[1] - 1)
     frac = (pos - lo).to(chunk.dtype)[None, :, None]
     return knots[:, lo] + frac * (knots[:, lo + 1] - knots[:, lo])
-
-
-def conditions_by_level(net: nn.Module, levels: Tensor, c_noise: Tensor, state: Tensor) -> dict[float, Cond]:
-    """The transformer's conditions for every noise level a sampler will call the denoiser at, computed before
-    sampling in one batched pass. Keys are the levels as the sampler passes them (levels (K,) already in the
-    dtype of x), so a call at another level (churn) is simply not found and computed on the spot."""
-    return dict(zip(levels.tolist(), batched_conditions(net, c_noise, state), strict=True))
 
 
 class Policy(nn.Module):

@@ -11,13 +11,11 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from mpdiff.diffusion.karras import append_dims, get_sampler, karras_scalings, rand_log_logistic
+from mpdiff.diffusion.score import LOSS_WEIGHTINGS, DiffusionConfig, ScoreDiffusion
+from mpdiff.nets.conditions import Cond, conditions_by_level
 from mpdiff.nets.encoders import StateTokens
-from mpdiff.nets.transformer import CausalTransformer, Cond, TransformerConfig
-from mpdiff.policies.base import OptimConfig, Policy, PolicyConfig, conditions_by_level, interpolate_linear
-from mpdiff.policies.mpd import DiffusionConfig
-
-LOSS_WEIGHTINGS = ("none", "edm")
+from mpdiff.nets.transformer import CausalTransformer, TransformerConfig
+from mpdiff.policies.base import OptimConfig, Policy, PolicyConfig, interpolate_linear
 
 
 @dataclass(frozen=True)
@@ -45,6 +43,7 @@ class BESOPolicy(Policy):
     def __init__(self, config: BESOConfig) -> None:
         super().__init__(config)
         c = config
+        self.diffusion = ScoreDiffusion(c.diffusion, "edm", c.loss_weighting)
         self.encoder = StateTokens(c.obs_dim, c.t_obs)
         self.net = CausalTransformer(c.net, c.action_dim, self.encoder.out_dim, c.t_obs, c.horizon, c.action_dim,
                                      readout="all", memory_mask=c.predict_past)
@@ -52,32 +51,20 @@ class BESOPolicy(Policy):
     def denoise(self, x: Tensor, sigma: Tensor, state: Tensor, cond: Cond | None = None) -> Tensor:
         """D(x; sigma) for x (B, H, D), sigma (B,), state (B, t_obs, O') -> (B, H, D); `cond` is the network's
         precomputed condition for (sigma, state), if any."""
-        c_skip, c_out, c_in, c_noise = karras_scalings(sigma, self.config.diffusion.sigma_data)
-        c_skip, c_out, c_in = (append_dims(c, x.dim()) for c in (c_skip, c_out, c_in))
-        return c_skip * x + c_out * self.net(c_in * x, c_noise, state, cond=cond)
+        return self.diffusion.denoise(lambda x_in, c_noise: self.net(x_in, c_noise, state, cond=cond), x, sigma)
 
     def _loss(self, batch: dict[str, Tensor], generator: torch.Generator | None) -> Tensor:
-        d = self.config.diffusion
         target = batch["action"][:, -self.config.horizon:]
-        sigma = rand_log_logistic((target.shape[0],), d.loc, d.scale, d.sigma_min, d.sigma_max,
-                                  generator=generator, device=target.device, dtype=target.dtype)
-        x = target + append_dims(sigma, 3) * self._noise(target.shape, target, generator)
-        err = (self.denoise(x, sigma, self.encoder(batch["obs"])) - target) ** 2
-        if self.config.loss_weighting == "edm":
-            _, c_out, _, _ = karras_scalings(sigma, d.sigma_data)
-            err = err / append_dims(c_out, 3) ** 2
-        return err.mean()
+        x, sigma = self.diffusion.add_noise(target, generator)
+        return self.diffusion.loss(self.denoise(x, sigma, self.encoder(batch["obs"])), target, sigma).mean()
 
     def _sample(self, obs: Tensor, init_pos: Tensor, init_vel: Tensor, times: Tensor | None,
                 generator: torch.Generator | None) -> Tensor:
-        c, d = self.config, self.config.diffusion
+        c = self.config
         state = self.encoder(obs)
-        sigmas = d.sigmas()
-        levels = sigmas[:-1].to(obs.dtype)
-        conds = conditions_by_level(self.net, levels, karras_scalings(levels, d.sigma_data)[3], state)
-        x = self._noise((obs.shape[0], c.horizon, c.action_dim), obs, generator) * sigmas[0].item()
-        kwargs = {"generator": generator} if d.sampler != "dpmpp_2m" else {}
-        x = get_sampler(d.sampler)(lambda x, sigma: self.denoise(x, sigma, state, conds.get(sigma[0].item())),
-                                   x, sigmas, **kwargs)
+        levels, c_noise = self.diffusion.levels(obs.dtype)
+        conds = conditions_by_level(self.net, levels, c_noise, state)
+        x = self.diffusion.sample(lambda x, sigma: self.denoise(x, sigma, state, conds.get(sigma[0].item())),
+                                  (obs.shape[0], c.horizon, c.action_dim), obs, generator)
         chunk = x[:, -c.t_pred:]
         return chunk if times is None else interpolate_linear(chunk, init_pos, c.dt, times.to(chunk))

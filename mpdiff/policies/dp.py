@@ -13,10 +13,11 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from mpdiff.diffusion.ddpm import DDPMSchedule, sample_ddim, sample_ddpm
+from mpdiff.nets.conditions import Cond, conditions_by_level
 from mpdiff.nets.encoders import FlattenHistory, StateTokens
-from mpdiff.nets.transformer import CausalTransformer, Cond, TransformerConfig
+from mpdiff.nets.transformer import CausalTransformer, TransformerConfig
 from mpdiff.nets.unet1d import ConditionalUnet1D, UNetConfig
-from mpdiff.policies.base import OptimConfig, Policy, PolicyConfig, conditions_by_level, interpolate_linear
+from mpdiff.policies.base import OptimConfig, Policy, PolicyConfig, interpolate_linear
 
 SAMPLERS = ("ddpm", "ddim")
 

@@ -17,15 +17,15 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
-from mpdiff.diffusion.karras import append_dims, get_sampler, get_sigmas, rand_log_logistic, trajectory_scalings
+from mpdiff.diffusion.score import DiffusionConfig, ScoreDiffusion
+from mpdiff.nets.conditions import Cond, conditions_by_level
 from mpdiff.nets.encoders import StateTokens
 from mpdiff.nets.mlp import FiLMMLP, MLPConfig
-from mpdiff.nets.transformer import CausalTransformer, Cond, TransformerConfig
+from mpdiff.nets.transformer import CausalTransformer, TransformerConfig
 from mpdiff.nets.unet1d import UNetConfig, UNetReadout
-from mpdiff.policies.base import Policy, PolicyConfig, conditions_by_level
+from mpdiff.policies.base import Policy, PolicyConfig
 from mpdiff.prodmp import ProDMP
 
 
@@ -43,34 +43,6 @@ class ProDMPConfig:
     weights_scale: float = 1.0
     goal_scale: float = 1.0
     auto_scale_basis: bool = False  # normalise each basis column to peak 1 (see ProDMP)
-
-
-@dataclass(frozen=True)
-class DiffusionConfig:
-    """Score-based diffusion in sigma (EDM); normalised action units (reference-mpd.md §3)."""
-
-    sigma_data: float = 0.5
-    sigma_min: float = 0.05
-    sigma_max: float = 10.0
-    loc: float = 0.5  # truncated log-logistic training density of sigma: location of ln sigma
-    scale: float = 0.5  # ... and its scale
-    num_steps: int = 3  # denoiser calls of the Euler sampler (Heun: 2 num_steps - 1)
-    sampler: str = "euler"  # euler | heun | dpmpp_2m
-    schedule: str = "exponential"  # exponential | karras
-
-    def __post_init__(self) -> None:
-        if not 0 < self.sigma_min < self.sigma_max:
-            raise ValueError(f"diffusion needs 0 < sigma_min < sigma_max, got {self.sigma_min}, {self.sigma_max}")
-        if not self.sigma_data > 0 or not self.scale > 0:
-            raise ValueError("diffusion.sigma_data and diffusion.scale must be > 0")
-        if self.num_steps < 1:
-            raise ValueError(f"diffusion.num_steps must be >= 1, got {self.num_steps}")
-        get_sampler(self.sampler)
-        get_sigmas(self.schedule, 1, self.sigma_min, self.sigma_max)
-
-    def sigmas(self) -> Tensor:
-        """(num_steps + 1,) float64 noise levels, sigma_max .. sigma_min, 0."""
-        return get_sigmas(self.schedule, self.num_steps, self.sigma_min, self.sigma_max)
 
 
 BACKBONES = ("transformer", "mlp", "unet")
@@ -114,6 +86,7 @@ class MPDPolicy(Policy):
             relative_goal=p.relative_goal, tau=p.tau_factor * c.t_pred * c.dt, weights_scale=p.weights_scale,
             goal_scale=p.goal_scale, num_basis_outside=p.num_basis_outside, auto_scale_basis=p.auto_scale_basis,
         )
+        self.diffusion = ScoreDiffusion(c.diffusion, "trajectory")
         self.encoder = StateTokens(c.obs_dim, c.t_obs)
         cond_dim = self.encoder.out_dim + (2 * c.action_dim if c.condition_on_init else 0)
         if c.backbone == "mlp":
@@ -131,11 +104,15 @@ class MPDPolicy(Policy):
         `cond` is the network's precomputed condition for (sigma, state), if any.
 
         Returns the denoised chunk (B, t_pred, D) and the ProDMP parameters (B, P)."""
-        _, _, c_in, c_noise = trajectory_scalings(sigma, self.config.diffusion.sigma_data)
         if cond is None:  # the precomputed condition already holds the state
             state = self._state(state, init_pos, init_vel)
-        params = self.net(append_dims(c_in, x.dim()) * x, c_noise, state, cond=cond)
-        return self.prodmp.decode(params, init_pos, init_vel), params
+        params = []
+
+        def network(x_in: Tensor, c_noise: Tensor) -> Tensor:  # F, then the decode: the chunk itself
+            params.append(self.net(x_in, c_noise, state, cond=cond))
+            return self.prodmp.decode(params[0], init_pos, init_vel)
+
+        return self.diffusion.denoise(network, x, sigma), params[0]
 
     def _state(self, state: Tensor, init_pos: Tensor, init_vel: Tensor) -> Tensor:
         """The network's condition tokens (B, t_obs, O'): the encoded observations, with condition_on_init also
@@ -146,22 +123,17 @@ class MPDPolicy(Policy):
         return torch.cat([state, start], dim=-1)
 
     def _loss(self, batch: dict[str, Tensor], generator: torch.Generator | None) -> Tensor:
-        d, c = self.config.diffusion, self.config
-        target = batch["action"][:, -c.t_pred:]  # a_t .. a_{t + t_pred - 1}
-        sigma = rand_log_logistic((target.shape[0],), d.loc, d.scale, d.sigma_min, d.sigma_max,
-                                  generator=generator, device=target.device, dtype=target.dtype)
-        x = target + append_dims(sigma, 3) * self._noise(target.shape, target, generator)
+        target = batch["action"][:, -self.config.t_pred:]  # a_t .. a_{t + t_pred - 1}
+        x, sigma = self.diffusion.add_noise(target, generator)
         denoised, _ = self.denoise(x, sigma, self.encoder(batch["obs"]), batch["init_pos"], batch["init_vel"])
-        return F.mse_loss(denoised, target)
+        return self.diffusion.loss(denoised, target, sigma).mean()
 
     def _sample(self, obs: Tensor, init_pos: Tensor, init_vel: Tensor, times: Tensor | None,
                 generator: torch.Generator | None) -> Tensor:
-        d, c = self.config.diffusion, self.config
+        c = self.config
         state = self.encoder(obs)
-        sigmas = d.sigmas()
-        levels = sigmas[:-1].to(obs.dtype)
-        conds = conditions_by_level(self.net, levels, trajectory_scalings(levels, d.sigma_data)[3],
-                                    self._state(state, init_pos, init_vel))
+        levels, c_noise = self.diffusion.levels(obs.dtype)
+        conds = conditions_by_level(self.net, levels, c_noise, self._state(state, init_pos, init_vel))
         final_params = None
 
         def denoise(x: Tensor, sigma: Tensor) -> Tensor:
@@ -169,10 +141,7 @@ class MPDPolicy(Policy):
             chunk, final_params = self.denoise(x, sigma, state, init_pos, init_vel, conds.get(sigma[0].item()))
             return chunk
 
-        x = self._noise((obs.shape[0], c.t_pred, c.action_dim), obs, generator) * sigmas[0].item()
-        sampler = get_sampler(d.sampler)
-        kwargs = {"generator": generator} if d.sampler != "dpmpp_2m" else {}
-        chunk = sampler(denoise, x, sigmas, **kwargs)
+        chunk = self.diffusion.sample(denoise, (obs.shape[0], c.t_pred, c.action_dim), obs, generator)
         if times is None:
             return chunk
         # The schedule ends at sigma = 0, where every sampler returns the last denoised estimate: that ProDMP.
