@@ -29,6 +29,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from mpdiff.eval.metrics import success_interval
+from mpdiff.policies import POLICY_NAMES, PRESETS
 from mpdiff.tasks import TASKS
 
 
@@ -88,11 +89,11 @@ def line(seed: int, r: dict) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("task", choices=tuple(TASKS))
-    parser.add_argument("policy", choices=("mpd", "beso", "dp_t", "dp_c"))
+    parser.add_argument("policy", choices=POLICY_NAMES)
     parser.add_argument("--data", required=True, help="demonstrations (oa: ../shared/data/obstacle_avoidance)")
     parser.add_argument("--seeds", type=int, default=3, help="training seeds F .. F+K-1")
     parser.add_argument("--first-seed", type=int, default=0, metavar="F", help="the first training seed")
-    parser.add_argument("--preset", default="cpu", choices=("paper", "cpu", "tiny"))
+    parser.add_argument("--preset", default="cpu", choices=PRESETS)
     parser.add_argument("--episodes", type=int, default=100, help="evaluation episodes per seed")
     parser.add_argument("--reset-seed", type=int, default=5000, help="evaluation episode i resets with S + i")
     parser.add_argument("--checkpoint", default="best", choices=("best", "last"))

@@ -8,10 +8,10 @@ import sys
 from pathlib import Path
 
 from mpdiff.errors import InputError
+from mpdiff.policies import POLICY_NAMES
+from mpdiff.policies import PRESETS as PRESET_NAMES
 from mpdiff.tasks import EXPERT_TASKS, TASKS
 
-POLICY_NAMES = ("mpd", "beso", "dp_t", "dp_c")
-PRESET_NAMES = ("paper", "cpu", "tiny")
 TASK_NAMES = tuple(TASKS)
 
 
@@ -45,10 +45,7 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="mpdiff", description="Movement Primitive Diffusion and its baselines.",
-                     formatter_class=_Formatter)
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+def _add_latency(sub: argparse._SubParsersAction) -> None:
     lat = sub.add_parser(
         "latency", formatter_class=_Formatter,
         help="batch-1 inference latency of predict (median and p95) and of ProDMP decoding",
@@ -69,6 +66,9 @@ def _build_parser() -> argparse.ArgumentParser:
     lat.add_argument("--threads", type=_positive_int, default=None, metavar="N",
                      help="torch intra-op threads (default: torch's choice, recorded in the output)")
     lat.add_argument("--json", default=None, metavar="FILE", help="also write the rows and machine as JSON")
+
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
     tr = sub.add_parser(
         "train", formatter_class=_Formatter, help="train a policy on a folder of demonstrations",
         description="Train a policy on demonstrations (one folder per demonstration, one .npz per key) and write a"
@@ -106,6 +106,8 @@ def _build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--device", default="auto", metavar="DEV", help="auto (cuda when present), cpu or cuda")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
 
+
+def _add_demos(sub: argparse._SubParsersAction) -> None:
     demos = sub.add_parser(
         "demos", formatter_class=_Formatter, help="record scripted demonstrations of a simulated task",
         description="Run the task's scripted demonstrator (human-like: velocity-limited, delayed, several"
@@ -121,6 +123,8 @@ def _build_parser() -> argparse.ArgumentParser:
     demos.add_argument("--images", action="store_true", help="also store 256x256 RGB frames (rgb.npz)")
     demos.add_argument("--no-progress", action="store_true", help="no progress bar")
 
+
+def _add_info(sub: argparse._SubParsersAction) -> None:
     info = sub.add_parser(
         "info", formatter_class=_Formatter, help="summarise a folder of demonstrations",
         description="Demonstrations, lengths, keys with shapes, dtypes and ranges, and the number of training"
@@ -132,6 +136,9 @@ def _build_parser() -> argparse.ArgumentParser:
                            " dataset.yaml")
     info.add_argument("--t-obs", type=_positive_int, default=3, metavar="N", help="observation steps per window")
     info.add_argument("--t-pred", type=_positive_int, default=12, metavar="N", help="predicted steps per window")
+
+
+def _add_eval(sub: argparse._SubParsersAction) -> None:
     ev = sub.add_parser(
         "eval", formatter_class=_Formatter, help="evaluate a trained run in closed loop in a simulated task",
         description="Roll the run's policy out in parallel environment processes: predict a chunk from the last"
@@ -168,6 +175,8 @@ def _build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--device", default="cpu", metavar="DEV", help="auto, cpu or cuda (for the policy)")
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
 
+
+def _add_eval_demos(sub: argparse._SubParsersAction) -> None:
     ed = sub.add_parser(
         "eval-demos", formatter_class=_Formatter, help="measure a folder of demonstrations with the eval metrics",
         description="The motion metrics of every demonstration in DIR, computed by the same code as for rollouts,"
@@ -183,6 +192,8 @@ def _build_parser() -> argparse.ArgumentParser:
                          " rate (hr_* metrics)")
     ed.add_argument("--out", default=None, metavar="FILE.json", help="also write the result as JSON")
 
+
+def _add_report(sub: argparse._SubParsersAction) -> None:
     rep = sub.add_parser(
         "report", formatter_class=_Formatter, help="HTML report with figures of a run or a folder of runs",
         description="Write DIR/report/index.html and its PNGs: the results table, motion metrics relative to the"
@@ -193,6 +204,8 @@ def _build_parser() -> argparse.ArgumentParser:
     rep.add_argument("dir", metavar="RUN_OR_SWEEP_DIR", help="a run directory or a folder of them")
     rep.add_argument("--out", default=None, metavar="DIR", help="report folder (default: DIR/report)")
 
+
+def _add_quickstart(sub: argparse._SubParsersAction) -> None:
     qs = sub.add_parser(
         "quickstart", formatter_class=_Formatter, help="the main job: demos, training, evaluation and a report",
         description="On a fresh machine, CPU only: record scripted Bimanual Tissue Manipulation demonstrations,"
@@ -212,6 +225,20 @@ def _build_parser() -> argparse.ArgumentParser:
     qs.add_argument("--workers", type=_positive_int, default=2, metavar="K", help="parallel processes")
     qs.add_argument("--seed", type=int, default=0, metavar="S", help="seed of demonstrations, training, evaluation")
     qs.add_argument("--device", default="auto", metavar="DEV", help="auto (cuda when present), cpu or cuda")
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="mpdiff", description="Movement Primitive Diffusion and its baselines.",
+                     formatter_class=_Formatter)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    _add_latency(sub)
+    _add_train(sub)
+    _add_demos(sub)
+    _add_info(sub)
+    _add_eval(sub)
+    _add_eval_demos(sub)
+    _add_report(sub)
+    _add_quickstart(sub)
     return parser
 
 

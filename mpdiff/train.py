@@ -277,144 +277,182 @@ def train(cfg: RunConfig, run_dir: Path, *, demos: list | None = None, resume: b
     eval_hook(ema_policy, normalizer, step) -> metrics runs every train.eval_every steps (and at the end) on the
     main process; its "score" (higher is better) then chooses the best checkpoint instead of the validation loss
     (mpdiff.eval.select.rollout_hook: closed-loop success)."""
-    run_dir = Path(run_dir)
-    device = device or torch.device("cpu")
-    tc = cfg.train
-    # -- seed, device, processes -----------------------------------------------------------------------------
-    ddp = _init_distributed(device)
-    torch.manual_seed(tc.seed)
-    if device.type == "cuda" and ddp.world > 1:
-        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
-        torch.cuda.set_device(device)
-
-    # -- data and normaliser (fitted on the training demonstrations only) ---------------------------------------
-    spec = cfg.dataset
-    if demos is None:
-        demos = load_demos(Path(cfg.data), spec.stored_keys, spec.image_keys, cfg.num_demos)
-    train_demos, val_demos = split_demos(demos, spec.val_fraction, tc.seed)
-    norm = fit_normalizer(train_demos, spec)
-    pc = cfg.policy
-    windows = make_windows(train_demos, spec, norm, pc["t_obs"], pc["t_pred"]).to(device)
-    val_windows = make_windows(val_demos, spec, norm, pc["t_obs"], pc["t_pred"]).to(device) if val_demos else None
-
-    # -- policy, EMA, optimiser, schedule ----------------------------------------------------------------------
-    config_cls, _ = POLICIES[cfg.policy_name]
-    policy = build_policy(cfg.policy_name, from_dict(config_cls, cfg.policy)).to(device)
-    ema = make_ema(policy)
-    o = policy.config.optim
-    # fused: one kernel over all parameters instead of a loop of small ones (about 10 % of a CPU step for DP-C)
-    optimizer = torch.optim.AdamW(policy.param_groups(), lr=o.lr, betas=o.betas, eps=o.eps, fused=True)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, o.warmup_steps, tc.steps))
-    model = policy
-    if ddp.world > 1:
-        ids = [device.index] if device.type == "cuda" else None
-        model = torch.nn.parallel.DistributedDataParallel(policy, device_ids=ids)
-    batch_per_rank = max(1, o.batch_size // ddp.world)
-    sampler = DistributedSampler(range(len(windows)), num_replicas=ddp.world, rank=ddp.rank, shuffle=True,
-                                 seed=tc.seed, drop_last=len(windows) >= ddp.world)
-    batches_per_epoch = max(1, len(sampler) // batch_per_rank)
-    noise = torch.Generator(device=device).manual_seed(tc.seed * 1000 + ddp.rank)
-
-    # -- resume ------------------------------------------------------------------------------------------------
-    step, best = 0, {"score": -math.inf, "step": None}
+    trainer = Trainer(cfg, Path(run_dir), demos=demos, device=device or torch.device("cpu"), eval_hook=eval_hook)
     if resume:
-        last = run_dir / "checkpoints" / "last"
+        trainer.resume()
+    else:
+        trainer.start()
+    bar = tqdm(total=cfg.train.steps, initial=trainer.step, desc=f"train {cfg.policy_name}", unit="step",
+               dynamic_ncols=True, disable=not (progress and trainer.ddp.main), mininterval=0.5)
+    trainer.policy.train()
+    while trainer.step < cfg.train.steps:
+        loss = trainer.optimise(trainer.next_batch())
+        bar.update(1)
+        if trainer.after_step(loss) is not None:
+            bar.set_postfix(loss=f"{trainer.last_mean:.4f}", lr=f"{trainer.scheduler.get_last_lr()[0]:.2e}")
+    bar.close()
+    return trainer.finish()
+
+
+class Trainer:
+    """One training run in pieces: setup (here), `start` or `resume`, then `next_batch`, `optimise` and
+    `after_step` per step, and `finish`. `train` strings them together."""
+
+    def __init__(self, cfg: RunConfig, run_dir: Path, *, demos: list | None, device: torch.device,
+                 eval_hook: EvalHook | None) -> None:
+        self.cfg, self.run_dir, self.eval_hook = cfg, run_dir, eval_hook
+        tc = cfg.train
+        # -- seed, device, processes
+        self.ddp = _init_distributed(device)
+        torch.manual_seed(tc.seed)
+        if device.type == "cuda" and self.ddp.world > 1:
+            device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+            torch.cuda.set_device(device)
+        self.device = device
+        # -- data and normaliser (fitted on the training demonstrations only)
+        spec, pc = cfg.dataset, cfg.policy
+        if demos is None:
+            demos = load_demos(Path(cfg.data), spec.stored_keys, spec.image_keys, cfg.num_demos)
+        self.train_demos, self.val_demos = split_demos(demos, spec.val_fraction, tc.seed)
+        self.norm = fit_normalizer(self.train_demos, spec)
+        self.windows = make_windows(self.train_demos, spec, self.norm, pc["t_obs"], pc["t_pred"]).to(device)
+        self.val_windows = (make_windows(self.val_demos, spec, self.norm, pc["t_obs"], pc["t_pred"]).to(device)
+                            if self.val_demos else None)
+        # -- policy, EMA, optimiser, schedule
+        config_cls, _ = POLICIES[cfg.policy_name]
+        self.policy = build_policy(cfg.policy_name, from_dict(config_cls, cfg.policy)).to(device)
+        self.ema = make_ema(self.policy)
+        o = self.policy.config.optim
+        # fused: one kernel over all parameters instead of a loop of small ones (about 10 % of a CPU step for DP-C)
+        self.optimizer = torch.optim.AdamW(self.policy.param_groups(), lr=o.lr, betas=o.betas, eps=o.eps, fused=True)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer,
+                                                           lambda s: lr_factor(s, o.warmup_steps, tc.steps))
+        self.model: torch.nn.Module = self.policy
+        if self.ddp.world > 1:
+            ids = [device.index] if device.type == "cuda" else None
+            self.model = torch.nn.parallel.DistributedDataParallel(self.policy, device_ids=ids)
+        # -- batches: epoch e's order is fixed by (seed, e), so a resumed run sees the same batches
+        self.batch_per_rank = max(1, o.batch_size // self.ddp.world)
+        self.sampler = DistributedSampler(range(len(self.windows)), num_replicas=self.ddp.world, rank=self.ddp.rank,
+                                          shuffle=True, seed=tc.seed, drop_last=len(self.windows) >= self.ddp.world)
+        self.batches_per_epoch = max(1, len(self.sampler) // self.batch_per_rank)
+        self.epoch: int | None = None
+        self.order: torch.Tensor | None = None
+        self.noise = torch.Generator(device=device).manual_seed(tc.seed * 1000 + self.ddp.rank)
+        self.step, self.best = 0, {"score": -math.inf, "step": None}
+        self.by_eval = eval_hook is not None and tc.eval_every > 0  # closed-loop success chooses `best`
+        self.window_loss, self.window_count, self.last_log, self.last_mean = 0.0, 0, time.perf_counter(), math.nan
+
+    def start(self) -> None:
+        """A new run: write config.json, normalizer.json and the info record."""
+        if self.ddp.main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(self.run_dir / "config.json", {**to_dict(self.cfg), "mpdiff_run": 1})
+            write_json_atomic(self.run_dir / "normalizer.json", self.norm.to_json())
+        self.metrics = _Metrics(self.run_dir / "metrics.jsonl", self.ddp.main, None)
+        if self.ddp.main:
+            self.metrics.write({"step": 0, "kind": "info", "machine": machine_info(self.device),
+                                "windows": len(self.windows),
+                                "val_windows": len(self.val_windows) if self.val_windows else 0,
+                                "train_demos": len(self.train_demos), "val_demos": len(self.val_demos),
+                                "params": sum(p.numel() for p in self.policy.parameters())})
+        self.last_log = time.perf_counter()
+
+    def resume(self) -> None:
+        """Continue from checkpoints/last: weights, EMA, optimiser, schedule, random states, step and best."""
+        last = self.run_dir / "checkpoints" / "last"
         ckpt = load_checkpoint(last)
-        if ckpt["state"].get("policy_name") != cfg.policy_name:
+        if ckpt["state"].get("policy_name") != self.cfg.policy_name:
             raise InputError(f"{last}: a checkpoint of policy {ckpt['state'].get('policy_name')!r}, but the run "
-                             f"is {cfg.policy_name!r}")
+                             f"is {self.cfg.policy_name!r}")
         try:
-            policy.load_state_dict(ckpt["model"])
-            ema.load_state_dict(ckpt["ema"])
-            optimizer.load_state_dict(ckpt["optimizer"])
+            self.policy.load_state_dict(ckpt["model"])
+            self.ema.load_state_dict(ckpt["ema"])
+            self.optimizer.load_state_dict(ckpt["optimizer"])
         except (RuntimeError, ValueError, KeyError) as e:
             raise InputError(f"{last}: does not fit the run's config: {str(e).splitlines()[0]}") from e
-        scheduler.load_state_dict(ckpt["state"]["scheduler"])
+        self.scheduler.load_state_dict(ckpt["state"]["scheduler"])
         torch.set_rng_state(ckpt["rng"]["torch"])
-        noise.set_state(ckpt["rng"]["noise"])
-        if "cuda" in ckpt["rng"] and device.type == "cuda":
-            torch.cuda.set_rng_state(ckpt["rng"]["cuda"], device)
-        step, best = ckpt["state"]["step"], ckpt["state"]["best"]
-    elif ddp.main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(run_dir / "config.json", {**to_dict(cfg), "mpdiff_run": 1})
-        write_json_atomic(run_dir / "normalizer.json", norm.to_json())
-    metrics = _Metrics(run_dir / "metrics.jsonl", ddp.main, step if resume else None)
-    if ddp.main and not resume:
-        metrics.write({"step": 0, "kind": "info", "machine": machine_info(device), "windows": len(windows),
-                       "val_windows": len(val_windows) if val_windows else 0, "train_demos": len(train_demos),
-                       "val_demos": len(val_demos), "params": sum(p.numel() for p in policy.parameters())})
+        self.noise.set_state(ckpt["rng"]["noise"])
+        if "cuda" in ckpt["rng"] and self.device.type == "cuda":
+            torch.cuda.set_rng_state(ckpt["rng"]["cuda"], self.device)
+        self.step, self.best = ckpt["state"]["step"], ckpt["state"]["best"]
+        self.metrics = _Metrics(self.run_dir / "metrics.jsonl", self.ddp.main, self.step)
+        self.last_log = time.perf_counter()
 
-    def checkpoint(name: str) -> None:
-        if not ddp.main:
-            return
-        state = {"step": step, "best": best, "scheduler": scheduler.state_dict(), "policy_name": cfg.policy_name}
-        save_checkpoint(run_dir / "checkpoints" / name, model=policy.state_dict(),
-                        ema=ema.state_dict(), optimizer=optimizer.state_dict(), rng=_rng_state(noise, device),
-                        state=state)
+    def next_batch(self) -> dict[str, torch.Tensor]:
+        """The batch of the current step (this rank's share)."""
+        if self.epoch != self.step // self.batches_per_epoch:
+            self.epoch = self.step // self.batches_per_epoch
+            self.sampler.set_epoch(self.epoch)
+            self.order = torch.tensor(list(self.sampler), device=self.device)
+        position = self.step % self.batches_per_epoch
+        return self.windows.batch(self.order[position * self.batch_per_rank:(position + 1) * self.batch_per_rank])
 
-    # -- the step loop -----------------------------------------------------------------------------------------
-    bar = tqdm(total=tc.steps, initial=step, desc=f"train {cfg.policy_name}", unit="step", dynamic_ncols=True,
-               disable=not (progress and ddp.main), mininterval=0.5)
-    window_loss, window_count, last_log = 0.0, 0, time.perf_counter()
-    by_eval = eval_hook is not None and tc.eval_every > 0  # closed-loop success chooses `best`, not val loss
-    epoch, order, position = None, None, 0
-    policy.train()
-    while step < tc.steps:
-        # batch: epoch e's order is fixed by (seed, e), so a resumed run sees the same batches
-        if epoch != step // batches_per_epoch:
-            epoch = step // batches_per_epoch
-            sampler.set_epoch(epoch)
-            order = torch.tensor(list(sampler), device=device)
-        position = step % batches_per_epoch
-        batch = windows.batch(order[position * batch_per_rank:(position + 1) * batch_per_rank])
-        # loss, backward, clip, step, EMA
-        loss = model(batch, generator=noise)
-        optimizer.zero_grad(set_to_none=True)
+    def optimise(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Loss, backward, clip, optimiser and schedule step, EMA update; returns the (detached) loss."""
+        loss = self.model(batch, generator=self.noise)
+        self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        if tc.grad_clip:
-            torch.nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip)
-        optimizer.step()
-        scheduler.step()
-        ema.update_parameters(policy)
-        step += 1
-        bar.update(1)
-        window_loss += loss.detach()
-        window_count += 1
-        # log
+        if self.cfg.train.grad_clip:
+            torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.cfg.train.grad_clip)
+        self.optimizer.step()
+        self.scheduler.step()
+        self.ema.update_parameters(self.policy)
+        self.step += 1
+        return loss.detach()
+
+    def after_step(self, loss: torch.Tensor) -> float | None:
+        """Log, validate, evaluate and checkpoint as the config asks at this step; the mean training loss since
+        the last log when this step logged, else None."""
+        tc, step, logged = self.cfg.train, self.step, None
+        self.window_loss += loss
+        self.window_count += 1
         if step % tc.log_every == 0 or step == tc.steps:
-            mean = float(window_loss) / window_count  # the only host sync of the loop
+            logged = self.last_mean = float(self.window_loss) / self.window_count  # the loop's only host sync
             now = time.perf_counter()
-            metrics.write({"step": step, "kind": "train", "loss": mean, "lr": scheduler.get_last_lr()[0],
-                           "steps_per_s": window_count / max(now - last_log, 1e-9)})
-            bar.set_postfix(loss=f"{mean:.4f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
-            window_loss, window_count, last_log = 0.0, 0, now
-        # validate, evaluate, checkpoint
+            self.metrics.write({"step": step, "kind": "train", "loss": logged,
+                                "lr": self.scheduler.get_last_lr()[0],
+                                "steps_per_s": self.window_count / max(now - self.last_log, 1e-9)})
+            self.window_loss, self.window_count, self.last_log = 0.0, 0, now
         improved = False
-        if val_windows is not None and tc.val_every and (step % tc.val_every == 0 or step == tc.steps):
-            val = validate(ema.module, val_windows, o.batch_size, tc.seed + 7, tc.deviation_windows)
-            metrics.write({"step": step, "kind": "val", **val})
-            if not by_eval and -val["loss"] > best["score"]:
-                best, improved = {"score": -val["loss"], "step": step}, True
-        if by_eval and ddp.main and (step % tc.eval_every == 0 or step == tc.steps):
-            result = eval_hook(ema.module, norm, step)
-            metrics.write({"step": step, "kind": "eval", **result})
-            if result.get("score", -math.inf) > best["score"]:
-                best, improved = {"score": result["score"], "step": step}, True
+        if self.val_windows is not None and tc.val_every and (step % tc.val_every == 0 or step == tc.steps):
+            val = validate(self.ema.module, self.val_windows, self.policy.config.optim.batch_size, tc.seed + 7,
+                           tc.deviation_windows)
+            self.metrics.write({"step": step, "kind": "val", **val})
+            if not self.by_eval and -val["loss"] > self.best["score"]:
+                self.best, improved = {"score": -val["loss"], "step": step}, True
+        if self.by_eval and self.ddp.main and (step % tc.eval_every == 0 or step == tc.steps):
+            result = self.eval_hook(self.ema.module, self.norm, step)
+            self.metrics.write({"step": step, "kind": "eval", **result})
+            if result.get("score", -math.inf) > self.best["score"]:
+                self.best, improved = {"score": result["score"], "step": step}, True
         if improved:
-            checkpoint("best")
+            self.checkpoint("best")
         if (tc.checkpoint_every and step % tc.checkpoint_every == 0) or step == tc.steps:
-            checkpoint("last")
-            if ddp.main:
-                plot_losses(metrics.records, run_dir / "loss.png")
-    bar.close()
-    if ddp.main and best["step"] is None:  # no validation ran: the last weights are the best we know
-        checkpoint("best")
-    if ddp.world > 1:  # every replica must hold the same weights after data-parallel training
-        checksum = torch.stack([p.double().sum() for p in policy.parameters()]).sum().reshape(1)
-        gathered = [torch.zeros_like(checksum) for _ in range(ddp.world)]
-        dist.all_gather(gathered, checksum)
-        metrics.write({"step": step, "kind": "final", "world_size": ddp.world,
-                       "replicas_in_sync": all(bool(torch.equal(g, gathered[0])) for g in gathered)})
-        dist.destroy_process_group()
-    return {"step": step, "records": metrics.records, "best": best}
+            self.checkpoint("last")
+            if self.ddp.main:
+                plot_losses(self.metrics.records, self.run_dir / "loss.png")
+        return logged
+
+    def checkpoint(self, name: str) -> None:
+        if not self.ddp.main:
+            return
+        state = {"step": self.step, "best": self.best, "scheduler": self.scheduler.state_dict(),
+                 "policy_name": self.cfg.policy_name}
+        save_checkpoint(self.run_dir / "checkpoints" / name, model=self.policy.state_dict(),
+                        ema=self.ema.state_dict(), optimizer=self.optimizer.state_dict(),
+                        rng=_rng_state(self.noise, self.device), state=state)
+
+    def finish(self) -> dict:
+        """`best` if nothing chose one, the replicas' agreement under torchrun; the final records."""
+        if self.ddp.main and self.best["step"] is None:  # no validation ran: the last weights are the best we know
+            self.checkpoint("best")
+        if self.ddp.world > 1:  # every replica must hold the same weights after data-parallel training
+            checksum = torch.stack([p.double().sum() for p in self.policy.parameters()]).sum().reshape(1)
+            gathered = [torch.zeros_like(checksum) for _ in range(self.ddp.world)]
+            dist.all_gather(gathered, checksum)
+            self.metrics.write({"step": self.step, "kind": "final", "world_size": self.ddp.world,
+                                "replicas_in_sync": all(bool(torch.equal(g, gathered[0])) for g in gathered)})
+            dist.destroy_process_group()
+        return {"step": self.step, "records": self.metrics.records, "best": self.best}

@@ -1,4 +1,4 @@
-"""The task registry is the one home of each task's facts: gymnasium, the command line and the envs agree with it."""
+"""The registries are the one home of their facts: gymnasium, the command line and the envs agree with them."""
 
 import argparse
 
@@ -62,3 +62,14 @@ def test_the_env_the_metrics_and_the_dataset_read_one_dt(name: str, tmp_path) ->
 def test_an_unknown_task_is_named_with_the_known_ones() -> None:
     with pytest.raises(ValueError, match="unknown task 'glt'; known: btm, rt, oa"):
         task_view("glt")
+
+
+def test_the_policy_names_of_the_command_line_are_the_registrys() -> None:
+    from mpdiff.policies import POLICY_NAMES
+    from mpdiff.policies.registry import POLICIES
+
+    assert tuple(POLICIES) == POLICY_NAMES
+    sub = next(a for a in _build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    for command in ("train", "quickstart"):
+        policy = next(a for a in sub.choices[command]._actions if "--policy" in a.option_strings)
+        assert tuple(policy.choices) == POLICY_NAMES

@@ -103,6 +103,40 @@ def _latency(agent: Agent, history: dict[str, np.ndarray], dt_out: float | None,
                       device=agent.device)
 
 
+def episode_records(episodes: list[Episode], view: TaskView, t_act: int, per_step: int | None,
+                    control_hz: float | None) -> tuple[list[dict], dict[str, np.ndarray]]:
+    """One record per episode (success, failure, steps, the task's numbers and, for episodes that ran, the motion
+    metrics, also of the high-rate stream) and the tool-tip paths by episode name."""
+    records, paths = [], {}
+    for ep in episodes:
+        record = {"index": ep.index, "seed": ep.seed, "success": ep.success, "failure": ep.failure,
+                  "steps": ep.steps, "chunks": ep.chunks}
+        arrays = ep.arrays()
+        if ep.steps >= 1:
+            record |= view.results(ep.infos)
+            paths[f"ep_{ep.index:04d}"] = view.tips(arrays)
+        if ep.failure is None and ep.steps >= 1:
+            record["metrics"] = episode_metrics(arrays, view, t_act)
+            if per_step is not None:
+                stream = np.concatenate(ep.stream)[: (ep.steps - 1) * per_step + 1]
+                record["metrics"] |= stream_metrics(stream, view, control_hz, t_act * per_step)
+        records.append(record)
+    return records, paths
+
+
+def policy_latency(agent: Agent, episode: Episode, view: TaskView, per_step: int | None, calls: int) -> dict | None:
+    """Batch-1 latency (ms) of the agent on the first t_obs + 1 rows of an episode, also of the dense call with
+    per_step; None when the episode is too short."""
+    history = {k: np.stack(v) for k, v in episode.rows.items() if k in agent.spec.stored_keys}
+    history = {k: v[: agent.t_obs + 1] for k, v in history.items()} if history else None
+    if not history or len(next(iter(history.values()))) < agent.t_obs:
+        return None
+    latency = {"batch": 1, **_latency(agent, history, None, calls)}
+    if per_step is not None:
+        latency["dense"] = _latency(agent, history, view.dt / per_step, calls)
+    return latency
+
+
 def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = None, *, checkpoint: str = "best",
              device: str | torch.device = "cpu", progress: bool = True, latency_calls: int = 200,
              make_env: Callable | None = None, on_chunk: Callable | None = None) -> dict:
@@ -133,20 +167,7 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
     episodes = rollout(agent, cfg, progress=progress, make_env=make_env, on_chunk=on_chunk, on_episode=on_episode)
     wall = time.perf_counter() - start
 
-    records, paths = [], {}
-    for ep in episodes:
-        record = {"index": ep.index, "seed": ep.seed, "success": ep.success, "failure": ep.failure,
-                  "steps": ep.steps, "chunks": ep.chunks}
-        arrays = ep.arrays()
-        if ep.steps >= 1:
-            record |= view.results(ep.infos)
-            paths[f"ep_{ep.index:04d}"] = view.tips(arrays)
-        if ep.failure is None and ep.steps >= 1:
-            record["metrics"] = episode_metrics(arrays, view, t_act)
-            if per_step is not None:
-                stream = np.concatenate(ep.stream)[: (ep.steps - 1) * per_step + 1]
-                record["metrics"] |= stream_metrics(stream, view, cfg.control_hz, t_act * per_step)
-        records.append(record)
+    records, paths = episode_records(episodes, view, t_act, per_step, cfg.control_hz)
     measured = [r["metrics"] for r in records if "metrics" in r]
     summary = summarise(measured)
     successes = sum(r["success"] for r in records)
@@ -159,14 +180,7 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
     summary_ok = summarise([r["metrics"] for r in records if "metrics" in r and r["success"]])
     relative_ok = relative_to(summary_ok, demos["metrics"]) if "metrics" in demos and summary_ok else None
 
-    history = {k: np.stack(v) for k, v in episodes[0].rows.items() if k in agent.spec.stored_keys}
-    history = {k: v[: agent.t_obs + 1] for k, v in history.items()} if history else None
-    latency = None
-    if history and len(next(iter(history.values()))) >= agent.t_obs:
-        latency = {"batch": 1, **_latency(agent, history, None, latency_calls)}
-        if per_step is not None:
-            latency["dense"] = _latency(agent, history, view.dt / per_step, latency_calls)
-
+    latency = policy_latency(agent, episodes[0], view, per_step, latency_calls)
     task = mode_summary(records)
     commit, dirty = git_commit()
     result = {

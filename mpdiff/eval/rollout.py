@@ -121,100 +121,120 @@ def rollout(agent: Agent, cfg: RolloutConfig, *, progress: bool = True, make_env
     if abs(spec.dt - view.dt) > 1e-9:
         raise InputError(f"the run was trained at dt = {spec.dt} s but task {cfg.task} steps at {view.dt} s")
     per_step = setpoints_per_step(cfg.control_hz, view.dt)
-    keep = agent.t_obs + 1  # one more row than observed: the action velocity of the previous step
-    generator = torch.Generator(device=agent.device).manual_seed(cfg.seed)
-    render = cfg.videos > 0
-    workers = [Worker(cfg.task, render, make_env, cfg.timeout_s) for _ in range(min(cfg.workers, cfg.episodes))]
-    slots = [_Slot(w) for w in workers]
-    queue = list(range(cfg.episodes))
-    done: dict[int, Episode] = {}
-    bar = tqdm(total=cfg.episodes, desc=f"eval {cfg.task}", unit="episode", disable=not progress, dynamic_ncols=True)
+    loop = _Loop(agent, cfg, view, t_act, per_step, make_env, on_chunk, on_episode, progress)
+    try:
+        return loop.run()
+    finally:
+        loop.close()
 
-    def finish(slot: _Slot, failure: str | None = None) -> None:
+
+class _Loop:
+    """The lock-step loop of `rollout`: slots (a worker and its episode), the queue of episode indices to run
+    and the episodes done."""
+
+    def __init__(self, agent: Agent, cfg: RolloutConfig, view: TaskView, t_act: int, per_step: int | None,
+                 make_env: Callable | None, on_chunk: Callable | None, on_episode: Callable | None,
+                 progress: bool) -> None:
+        self.agent, self.cfg, self.view, self.t_act, self.per_step = agent, cfg, view, t_act, per_step
+        self.on_chunk, self.on_episode = on_chunk, on_episode
+        self.keep = agent.t_obs + 1  # one more row than observed: the action velocity of the previous step
+        self.generator = torch.Generator(device=agent.device).manual_seed(cfg.seed)
+        render = cfg.videos > 0
+        self.workers = [Worker(cfg.task, render, make_env, cfg.timeout_s)
+                        for _ in range(min(cfg.workers, cfg.episodes))]
+        self.slots = [_Slot(w) for w in self.workers]
+        self.queue = list(range(cfg.episodes))
+        self.done: dict[int, Episode] = {}
+        self.bar = tqdm(total=cfg.episodes, desc=f"eval {cfg.task}", unit="episode", disable=not progress,
+                        dynamic_ncols=True)
+        self.max_chunks = math.ceil(2000 / t_act)  # a guard only: the envs' time limits end episodes much sooner
+
+    def run(self) -> list[Episode]:
+        self.start_episodes()
+        while any(s.episode is not None for s in self.slots) or self.queue:
+            active = [s for s in self.slots if s.episode is not None]
+            if active:
+                self.advance(active)
+            self.start_episodes()
+        return [self.done[i] for i in range(self.cfg.episodes)]
+
+    def close(self) -> None:
+        self.bar.close()
+        for w in self.workers:
+            w.close()
+
+    def finish(self, slot: _Slot, failure: str | None = None) -> None:
         ep = slot.episode
         ep.failure = failure
         ep.success = failure is None and bool(ep.infos and ep.infos[-1].get("is_success", False))
-        done[ep.index] = ep
+        self.done[ep.index] = ep
         slot.episode = None
-        bar.update(1)
-        bar.set_postfix(success=f"{sum(e.success for e in done.values())}/{len(done)}")
-        if on_episode is not None:
-            on_episode(ep)
+        self.bar.update(1)
+        self.bar.set_postfix(success=f"{sum(e.success for e in self.done.values())}/{len(self.done)}")
+        if self.on_episode is not None:
+            self.on_episode(ep)
         ep.frames = []  # videos are written by on_episode; keep the memory bounded
 
-    def fail(slot: _Slot, reason: str) -> None:
-        slot.worker.restart()
-        finish(slot, reason)
-
-    def reply_or_fail(slot: _Slot, reason: str | None, deadline: float) -> tuple | None:
-        """The worker's reply to the request just sent, or None after failing the slot's episode."""
+    def reply_or_fail(self, slot: _Slot, reason: str | None, deadline: float) -> tuple | None:
+        """The worker's reply to the request just sent, or None after restarting the worker and failing the
+        slot's episode."""
         reply = None
         if reason is None:
             reply, reason = slot.worker.receive(deadline)
         if reason is not None:
-            fail(slot, reason)
+            slot.worker.restart()
+            self.finish(slot, reason)
         return reply
 
-    def start_episodes() -> None:
+    def start_episodes(self) -> None:
         """Reset idle slots with the next episode indices (in slot order, so assignment is deterministic)."""
-        pending = []
-        for slot in slots:
-            if slot.episode is None and queue:
-                index = queue.pop(0)
-                slot.episode = Episode(index=index, seed=cfg.reset_seed + index)
+        spec, pending = self.agent.spec, []
+        for slot in self.slots:
+            if slot.episode is None and self.queue:
+                index = self.queue.pop(0)
+                slot.episode = Episode(index=index, seed=self.cfg.reset_seed + index)
                 reason = slot.worker.send(("reset", slot.episode.seed))
-                pending.append((slot, reason, time.monotonic() + cfg.timeout_s))
+                pending.append((slot, reason, time.monotonic() + self.cfg.timeout_s))
         for slot, reason, deadline in pending:
-            reply = reply_or_fail(slot, reason, deadline)
+            reply = self.reply_or_fail(slot, reason, deadline)
             if reply is None:
                 continue
             _, obs, frame = reply
             slot.obs = obs
-            start = view.commanded(obs)
-            slot.history = {k: [np.asarray(obs[k], np.float64)] * keep for k in spec.stored_keys
+            start = self.view.commanded(obs)
+            slot.history = {k: [np.asarray(obs[k], np.float64)] * self.keep for k in spec.stored_keys
                             if k != spec.action_key}
-            slot.history[spec.action_key] = [np.asarray(start, np.float64)] * keep
+            slot.history[spec.action_key] = [np.asarray(start, np.float64)] * self.keep
             if frame is not None:
                 slot.episode.frames.append(frame)
-            if per_step is not None:
+            if self.per_step is not None:
                 slot.episode.stream.append(np.asarray(start, np.float64)[None])
 
-    max_chunks = math.ceil(2000 / t_act)  # a guard only: the envs' time limits end every episode much sooner
-    start_episodes()
-    try:
-        while any(s.episode is not None for s in slots) or queue:
-            active = [s for s in slots if s.episode is not None]
-            if not active:
-                start_episodes()
+    def advance(self, active: list[_Slot]) -> None:
+        """One batched prediction for the active slots, then t_act steps of each in its worker."""
+        histories = [_history(s) for s in active]
+        per_step, t_act = self.per_step, self.t_act
+        if per_step is None:
+            chunks, paths = self.agent.act_batch(histories, generator=self.generator), None
+        else:
+            dense = self.agent.act_batch(histories, dt_out=self.view.dt / per_step, generator=self.generator)
+            chunks, paths = dense[:, per_step - 1::per_step], dense
+        if self.on_chunk is not None:
+            self.on_chunk(self.workers)
+        pending = []
+        for i, slot in enumerate(active):
+            actions = chunks[i, :t_act]
+            steps = None if paths is None else paths[i, : t_act * per_step].reshape(t_act, per_step, -1)
+            slot.episode.chunks += 1
+            pending.append((slot, actions, steps, slot.worker.send(("steps", actions, steps)),
+                            time.monotonic() + self.cfg.timeout_s))
+        for slot, actions, steps, reason, deadline in pending:
+            reply = self.reply_or_fail(slot, reason, deadline)
+            if reply is None:
                 continue
-            histories = [_history(s) for s in active]
-            if per_step is None:
-                chunks, paths = agent.act_batch(histories, generator=generator), None
-            else:
-                dense = agent.act_batch(histories, dt_out=view.dt / per_step, generator=generator)
-                chunks, paths = dense[:, per_step - 1::per_step], dense
-            if on_chunk is not None:
-                on_chunk(workers)
-            pending = []
-            for i, slot in enumerate(active):
-                actions = chunks[i, :t_act]
-                steps = None if paths is None else paths[i, : t_act * per_step].reshape(t_act, per_step, -1)
-                slot.episode.chunks += 1
-                pending.append((slot, actions, steps, slot.worker.send(("steps", actions, steps)),
-                                time.monotonic() + cfg.timeout_s))
-            for slot, actions, steps, reason, deadline in pending:
-                reply = reply_or_fail(slot, reason, deadline)
-                if reply is None:
-                    continue
-                ended = _record(slot, reply[1], actions, steps, spec, view, keep)
-                if ended or slot.episode.chunks >= max_chunks:
-                    finish(slot)
-            start_episodes()
-    finally:
-        bar.close()
-        for w in workers:
-            w.close()
-    return [done[i] for i in range(cfg.episodes)]
+            ended = _record(slot, reply[1], actions, steps, self.agent.spec, self.view, self.keep)
+            if ended or slot.episode.chunks >= self.max_chunks:
+                self.finish(slot)
 
 
 def _record(slot: _Slot, out: list, actions: np.ndarray, paths: np.ndarray | None, spec, view: TaskView,  # noqa: ANN001

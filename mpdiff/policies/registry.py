@@ -7,6 +7,7 @@ from typing import Any
 from mpdiff.config import dotted_to_nested as _nested
 from mpdiff.config import from_dict, load_preset, merge
 from mpdiff.errors import InputError
+from mpdiff.policies import PRESETS
 from mpdiff.policies.base import Policy, PolicyConfig
 from mpdiff.policies.beso import BESOConfig, BESOPolicy
 from mpdiff.policies.dp import DPCConfig, DPCPolicy, DPTConfig, DPTPolicy
@@ -18,7 +19,6 @@ POLICIES: dict[str, tuple[type[PolicyConfig], type[Policy]]] = {
     "dp_t": (DPTConfig, DPTPolicy),
     "dp_c": (DPCConfig, DPCPolicy),
 }
-PRESETS = ("paper", "cpu", "tiny")
 
 
 def _lookup(name: str) -> tuple[type[PolicyConfig], type[Policy]]:
