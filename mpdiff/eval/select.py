@@ -29,10 +29,8 @@ def selection_score(successes: int, episodes: int, entropy: float | None, min_en
     """Success rate in [0, 1]; with modes (obstacle avoidance) times min(1, entropy / min_entropy), entropy
     normalised to [0, 1], plus 0.001 * entropy so that equal scores go to the more varied checkpoint.
 
-    A checkpoint must reach both: one that succeeds every time in one way scores 0 (a seed-1 run's step 8000 had
-    48/48 successes in one mode), and above min_entropy (the oa goal's 0.7) more modes no longer buy successes:
-    the plain product, min_entropy = 1, chose seed 0's step 17000 (43/48, entropy 0.83 in these rollouts) over
-    step 19000 (46/48, 0.77), which then succeeded 88 % against 91 % in 192 episodes of `mpdiff eval`."""
+    A checkpoint must reach both: one that succeeds every time in one way scores 0, and above min_entropy (the oa
+    goal's 0.7) more modes no longer buy successes (docs/experiments/obstacle-avoidance.md measures the choice)."""
     rate = successes / episodes
     if entropy is None:
         return rate
