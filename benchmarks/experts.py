@@ -11,21 +11,17 @@ from collections import Counter
 
 import numpy as np
 
-from mpdiff.envs.btm import BimanualTissueManipulationEnv
-from mpdiff.envs.experts.btm import BTMExpert
-from mpdiff.envs.experts.rt import RTExpert
-from mpdiff.envs.rt import RopeThreadingEnv
-
-TASKS = {"btm": (BimanualTissueManipulationEnv, BTMExpert, 150), "rt": (RopeThreadingEnv, RTExpert, 250)}
+import mpdiff.envs  # noqa: F401  (sets the headless rendering backend before mujoco loads)
+from mpdiff.tasks import EXPERT_TASKS, TASKS
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", default="btm", choices=sorted(TASKS))
+    parser.add_argument("--task", default="btm", choices=EXPERT_TASKS)
     parser.add_argument("--episodes", type=int, default=50)
     args = parser.parse_args()
-    env_cls, expert_cls, max_steps = TASKS[args.task]
-    env = env_cls()
+    task = TASKS[args.task]
+    env, expert_cls, max_steps = task.env_class()(), task.expert_class(), task.max_steps
     successes, lengths, strategies = 0, [], Counter()
     start = time.perf_counter()
     for seed in range(args.episodes):

@@ -42,10 +42,11 @@ from mpdiff.envs.oa import (
     ObstacleAvoidanceEnv,
     mode_index,
 )
+from mpdiff.tasks import TASKS
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "obstacle_avoidance"
 KEYS = ["action", "agent_pos", "agent_vel", "mode"]
-MAX_STEPS = 150  # the registration's time limit
+MAX_STEPS = TASKS["oa"].max_steps  # the registration's time limit
 
 
 def clearance(path_xy: np.ndarray) -> float:
