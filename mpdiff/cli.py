@@ -5,11 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import textwrap
 from pathlib import Path
 
 from mpdiff.errors import InputError
 from mpdiff.policies import POLICY_NAMES
 from mpdiff.policies import PRESETS as PRESET_NAMES
+from mpdiff.runtime import DEFAULT_THREADS
 from mpdiff.tasks import EXPERT_TASKS, TASKS
 
 TASK_NAMES = tuple(TASKS)
@@ -23,11 +25,24 @@ class _Parser(argparse.ArgumentParser):
     """argparse that reports usage errors as InputError (one line, exit status 2) instead of exiting."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        raise InputError(f"{self.prog}: {message}")
+        command = self.prog.removeprefix("mpdiff").strip()  # main prints "mpdiff: error: " before it
+        raise InputError(f"{command}: {message}" if command else message)
 
 
-class _Formatter(argparse.RawDescriptionHelpFormatter):
-    """Shows each option's default unless it is None or False (their help says what happens then)."""
+class _Formatter(argparse.HelpFormatter):
+    """Wraps description paragraphs to the terminal, keeps indented lines (examples) as written, and shows each
+    option's default unless it is None or False (their help says what happens then)."""
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        blocks = []
+        for block in text.split("\n\n"):
+            lines = block.splitlines()
+            if any(line.startswith("  ") for line in lines):
+                blocks.append("\n".join(indent + line for line in lines))
+            else:
+                blocks.append(textwrap.fill(" ".join(block.split()), width, initial_indent=indent,
+                                            subsequent_indent=indent))
+        return "\n\n".join(blocks)
 
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
@@ -39,10 +54,20 @@ class _Formatter(argparse.RawDescriptionHelpFormatter):
 
 
 def _positive_int(text: str) -> int:
-    value = int(text)
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
     return value
+
+
+def _add_threads(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--threads", type=_positive_int, default=DEFAULT_THREADS, metavar="N",
+                        help="torch threads of this process and the ones it starts; 1 holds up when other jobs share"
+                             " the cores (with 2 on 2 shared cores a job can run many times slower), more can be"
+                             " faster on idle cores. Recorded beside every timing with the load average")
 
 
 def _add_latency(sub: argparse._SubParsersAction) -> None:
@@ -55,16 +80,17 @@ def _add_latency(sub: argparse._SubParsersAction) -> None:
     lat.add_argument("--policy", default="mpd", choices=(*POLICY_NAMES, "all"), metavar="NAME",
                      help=f"policy to time: one of {', '.join(POLICY_NAMES)} or all")
     lat.add_argument("--preset", default="paper", choices=(*PRESET_NAMES, "all"), metavar="PRESET",
-                     help=f"model profile: one of {', '.join(PRESET_NAMES)} or all")
+                     help=f"model profile: one of {', '.join(PRESET_NAMES)} or all (default paper, unlike train's"
+                          " cpu: the sizes whose latency the paper reports)")
     lat.add_argument("--obs-dim", type=_positive_int, default=16, metavar="O", help="observation features per step")
     lat.add_argument("--action-dim", type=_positive_int, default=4, metavar="D", help="action DoF")
     lat.add_argument("--calls", type=_positive_int, default=200, metavar="N", help="timed calls (after warm-up)")
     lat.add_argument("--warmup", type=int, default=20, metavar="N", help="untimed calls first")
     lat.add_argument("--dt-out", type=float, default=None, metavar="S",
                      help="also decode/interpolate the chunk every S seconds (e.g. 0.001 for 1 kHz)")
-    lat.add_argument("--device", default="cpu", metavar="DEV", help="auto, cpu or cuda")
-    lat.add_argument("--threads", type=_positive_int, default=None, metavar="N",
-                     help="torch intra-op threads (default: torch's choice, recorded in the output)")
+    lat.add_argument("--device", default="cpu", metavar="DEV",
+                     help="auto, cpu or cuda (default cpu, unlike train's auto: the table is the CPU's unless asked)")
+    _add_threads(lat)
     lat.add_argument("--json", default=None, metavar="FILE", help="also write the rows and machine as JSON")
 
 
@@ -80,8 +106,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                     " Any further --section.key=value overrides a config field: train.* the loop (e.g."
                     " --train.val_every=200), data.* the dataset description, everything else the policy"
                     " (e.g. --t_pred=24, --optim.lr=3e-4, --net.d_model=128, --diffusion.num_steps=5).",
-        epilog="examples:\n  mpdiff train --data ../shared/data/obstacle_avoidance --task oa --policy mpd --preset tiny"
-               " --steps 200 --out runs/oa-mpd\n  mpdiff train --resume runs/oa-mpd")
+        epilog="examples:\n  mpdiff train --data data/btm --task btm --policy mpd --out runs/btm-mpd\n"
+               "  mpdiff train --data ../shared/data/obstacle_avoidance --task oa --preset tiny --steps 200\n"
+               "  mpdiff train --resume runs/btm-mpd")
     tr.add_argument("--data", metavar="DIR", help="folder of demonstration folders")
     tr.add_argument("--task", default=None, choices=TASK_NAMES, metavar="TASK",
                     help=f"the task ({_one_of(TASK_NAMES)}): its dataset description when DIR has no dataset.yaml,"
@@ -104,6 +131,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--checkpoint-every", type=_positive_int, default=None, metavar="N",
                     help="steps between checkpoints (default: the profile's)")
     tr.add_argument("--device", default="auto", metavar="DEV", help="auto (cuda when present), cpu or cuda")
+    _add_threads(tr)
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -119,8 +147,10 @@ def _add_demos(sub: argparse._SubParsersAction) -> None:
     demos.add_argument("--num", type=_positive_int, required=True, metavar="N", help="demonstrations to record")
     demos.add_argument("--out", required=True, metavar="DIR", help="new (or empty) folder for the demonstrations")
     demos.add_argument("--seed", type=int, default=0, metavar="S", help="demonstration i starts from reset seed S + i")
-    demos.add_argument("--workers", type=_positive_int, default=1, metavar="K", help="parallel processes")
+    demos.add_argument("--workers", type=_positive_int, default=2, metavar="K",
+                       help="parallel processes; the demonstrations are the same for any K")
     demos.add_argument("--images", action="store_true", help="also store 256x256 RGB frames (rgb.npz)")
+    _add_threads(demos)
     demos.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -145,8 +175,8 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
                     " t_obs observations and the commanded state, execute t_act actions, re-plan. Episode i resets"
                     " with seed S + i (--reset-seed, default 1000); a crashed or hanging worker is restarted and its"
                     " episode counted as a failure. Writes OUT (the result JSON: success rate with a 95 % Wilson"
-                    " interval, every metric of design.md section 4, each also relative to the run's training"
-                    " demonstrations, the reset seeds, latency, machine, git commit), OUT.episodes.jsonl,"
+                    " interval, every motion metric (docs/guide.md, Evaluation), each also relative to the run's"
+                    " training demonstrations, the reset seeds, latency, machine, git commit), OUT.episodes.jsonl,"
                     " OUT.paths.npz and, with --video, mp4 files.",
         epilog="examples:\n  mpdiff eval runs/btm-mpd --task btm --episodes 100 --workers 2\n"
                "  mpdiff eval runs/btm-mpd --task btm --control-hz 50 --video 3")
@@ -172,7 +202,11 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--timeout", type=float, default=120.0, metavar="S",
                     help="seconds a worker may take for one chunk before it is restarted")
     ev.add_argument("--out", default=None, metavar="FILE.json", help="result file (default: RUN_DIR/eval/TASK.json)")
-    ev.add_argument("--device", default="cpu", metavar="DEV", help="auto, cpu or cuda (for the policy)")
+    ev.add_argument("--force", action="store_true", help="replace an existing result file (and its videos)")
+    ev.add_argument("--device", default="cpu", metavar="DEV",
+                    help="auto, cpu or cuda, for the policy (default cpu, unlike train's auto: the result's latency"
+                         " is then the CPU's unless asked)")
+    _add_threads(ev)
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -208,14 +242,19 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
 def _add_quickstart(sub: argparse._SubParsersAction) -> None:
     qs = sub.add_parser(
         "quickstart", formatter_class=_Formatter, help="the main job: demos, training, evaluation and a report",
-        description="On a fresh machine, CPU only: record scripted Bimanual Tissue Manipulation demonstrations,"
-                    " train MPD with the cpu profile, evaluate it in closed loop (also at a 50 Hz setpoint rate),"
-                    " write the HTML report and print a summary. Steps already done in OUT are reused, so an"
-                    " interrupted quickstart continues where it stopped.",
-        epilog="example:\n  mpdiff quickstart --out quickstart")
+        description="On a fresh machine, CPU only: record scripted Bimanual Tissue Manipulation demonstrations"
+                    " (or use --data), train MPD with the cpu profile, evaluate it in closed loop with the chunks"
+                    " executed as setpoints at 5 times the control rate, write the HTML report and print a summary."
+                    " Steps already done in OUT are reused, so an interrupted quickstart continues where it"
+                    " stopped.",
+        epilog="examples:\n  mpdiff quickstart --out quickstart\n"
+               "  mpdiff quickstart --task oa --data ../shared/data/obstacle_avoidance --out quickstart-oa")
     qs.add_argument("--out", default="quickstart", metavar="DIR", help="folder for data, run and report")
-    qs.add_argument("--task", default="btm", choices=EXPERT_TASKS, metavar="TASK",
-                    help=f"a task with a scripted demonstrator: {_one_of(EXPERT_TASKS)}")
+    qs.add_argument("--task", default="btm", choices=TASK_NAMES, metavar="TASK",
+                    help=f"{_one_of(TASK_NAMES)}; one without a scripted demonstrator (oa) needs --data")
+    qs.add_argument("--data", default=None, metavar="DIR",
+                    help="train on these demonstrations instead of recording --demos of them (with --task oa: the"
+                         " authors' 74, ../shared/data/obstacle_avoidance)")
     qs.add_argument("--policy", default="mpd", choices=POLICY_NAMES, metavar="NAME", help="policy to train")
     qs.add_argument("--demos", type=_positive_int, default=100, metavar="N", help="demonstrations to record")
     qs.add_argument("--steps", type=_positive_int, default=None, metavar="N",
@@ -225,11 +264,34 @@ def _add_quickstart(sub: argparse._SubParsersAction) -> None:
     qs.add_argument("--workers", type=_positive_int, default=2, metavar="K", help="parallel processes")
     qs.add_argument("--seed", type=int, default=0, metavar="S", help="seed of demonstrations, training, evaluation")
     qs.add_argument("--device", default="auto", metavar="DEV", help="auto (cuda when present), cpu or cuda")
+    qs.add_argument("--control-hz", type=float, default=None, metavar="HZ",
+                    help="setpoint rate of the evaluation (default: 5 times the task's control rate)")
+    qs.add_argument("--video", type=int, default=2, metavar="N",
+                    help="keep up to N success and N failure videos (0: none)")
+    _add_threads(qs)
+    qs.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _version() -> str:
+    from mpdiff import __version__
+
+    return __version__
 
 
 def _build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="mpdiff", description="Movement Primitive Diffusion and its baselines.",
-                     formatter_class=_Formatter)
+    parser = _Parser(
+        prog="mpdiff", formatter_class=_Formatter,
+        description="Movement Primitive Diffusion (MPD) and its baselines (BESO, DP-T, DP-C): record or bring"
+                    " demonstrations, train a policy, evaluate it in closed loop in a simulated task, and report."
+                    " New here? `mpdiff quickstart` runs the whole path on a CPU in a few minutes.",
+        epilog="examples:\n"
+               "  mpdiff quickstart                                   # demos, training, evaluation, report\n"
+               "  mpdiff demos --task btm --num 150 --out data/btm\n"
+               "  mpdiff train --data data/btm --task btm --policy mpd --out runs/btm-mpd\n"
+               "  mpdiff eval runs/btm-mpd --task btm --episodes 100\n"
+               "  mpdiff report runs/btm-mpd\n"
+               "  mpdiff COMMAND --help                               # every option of a command")
+    parser.add_argument("--version", action="version", version=f"mpdiff {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     _add_latency(sub)
     _add_train(sub)
@@ -323,7 +385,6 @@ def _cmd_info(args: argparse.Namespace, extra: list[str]) -> int:
 
 
 def _cmd_latency(args: argparse.Namespace, extra: list[str]) -> int:
-    import torch
 
     if extra:
         raise InputError(f"unrecognized arguments: {' '.join(extra)}")
@@ -331,8 +392,6 @@ def _cmd_latency(args: argparse.Namespace, extra: list[str]) -> int:
     from mpdiff.io import write_json_atomic
     from mpdiff.runtime import machine_info, resolve_device
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
     names = POLICY_NAMES if args.policy == "all" else (args.policy,)
     presets = PRESET_NAMES if args.preset == "all" else (args.preset,)
@@ -364,7 +423,7 @@ def _cmd_eval(args: argparse.Namespace, extra: list[str]) -> int:
                         workers=args.workers, t_act=args.t_act, control_hz=args.control_hz, videos=args.video,
                         timeout_s=args.timeout)
     result = evaluate(args.run, cfg, args.out, checkpoint=args.checkpoint, device=resolve_device(args.device),
-                      progress=not args.no_progress)
+                      progress=not args.no_progress, force=args.force)
     print(format_result(result))
     print(f"result -> {args.out or Path(args.run) / 'eval' / f'{args.task}.json'}")
     return 0
@@ -403,7 +462,8 @@ def _cmd_quickstart(args: argparse.Namespace, extra: list[str]) -> int:
         raise InputError(f"unrecognized arguments: {' '.join(extra)}")
     return quickstart(Path(args.out), task=args.task, policy=args.policy, demos=args.demos, steps=args.steps,
                       preset=args.preset, episodes=args.episodes, workers=args.workers, seed=args.seed,
-                      device=args.device)
+                      device=args.device, control_hz=args.control_hz, videos=args.video, data=args.data,
+                      progress=not args.no_progress)
 
 
 COMMANDS = {"latency": _cmd_latency, "train": _cmd_train, "info": _cmd_info, "demos": _cmd_demos,
@@ -418,7 +478,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return 2
+        if getattr(args, "threads", None) is not None:  # before torch loads: its OpenMP reads these once
+            from mpdiff.runtime import set_threads
+
+            set_threads(args.threads)
         return COMMANDS[args.command](args, extra)
+    except SystemExit as e:  # --help and --version
+        return e.code if isinstance(e.code, int) else 0
     except InputError as e:
         print(f"mpdiff: error: {e}", file=sys.stderr)
         return 2

@@ -249,7 +249,8 @@ class ProDMP:
         stacked = np.concatenate([pos.reshape(-1, k, pos.shape[-1]), vel.reshape(-1, k, vel.shape[-1])], axis=1)
         if times is None or times.dim() == 1:
             stacked = stacked[0]
-        tensor = torch.as_tensor(stacked, dtype=dtype, device=device)
+        with torch.inference_mode(False):  # a basis cached by predict() must also serve training (autograd)
+            tensor = torch.as_tensor(stacked, dtype=dtype, device=device)
         self._cache[key] = tensor
         if len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)

@@ -1,19 +1,53 @@
-"""Where code runs: device resolution and a description of the machine for every reported number."""
+"""Where code runs: device resolution, torch threads, and a description of the machine for every reported number.
+
+Light to import (torch loads on first use), so that the command line can set the threads before torch starts."""
 
 from __future__ import annotations
 
 import os
 import platform
-
-import torch
+from typing import TYPE_CHECKING
 
 from mpdiff.errors import InputError
 
+if TYPE_CHECKING:
+    import torch
+
 DEVICES = ("auto", "cpu", "cuda")
+# torch threads per process unless --threads says otherwise. Two 2-thread jobs on 2 cores, or one beside any other
+# busy process, run many times slower than with one thread each (spinning OpenMP workers wait for a core):
+# benchmarks/threads.py, docs/experiments/threads.md.
+DEFAULT_THREADS = 1
+
+
+def set_threads(threads: int | None) -> int:
+    """Use `threads` torch intra-op threads in this process (None: DEFAULT_THREADS) and hand the same to the
+    processes it starts (OMP_NUM_THREADS); idle OpenMP threads sleep instead of spinning (OMP_WAIT_POLICY=PASSIVE,
+    read when torch first loads, so it applies to child processes and to this one only if torch is not loaded
+    yet). Returns the number of threads."""
+    threads = DEFAULT_THREADS if threads is None else int(threads)
+    if threads < 1:
+        raise InputError(f"--threads: must be >= 1, got {threads}")
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    import torch
+
+    torch.set_num_threads(threads)
+    return threads
+
+
+def load_average() -> float | None:
+    """The 1-minute load average (runnable processes), None where the platform has none."""
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:
+        return None
 
 
 def resolve_device(name: str) -> torch.device:
     """"auto" -> cuda when available, else cpu; "cuda" without a GPU is an InputError."""
+    import torch
+
     if name not in DEVICES and not name.startswith("cuda:"):
         raise InputError(f"--device: expected one of {', '.join(DEVICES)}, got {name!r}")
     if name == "auto":
@@ -36,11 +70,15 @@ def cpu_model() -> str:
 
 
 def machine_info(device: torch.device | None = None) -> dict:
-    """CPU model, cores, torch threads and version, and the GPU's name when the device is CUDA."""
+    """CPU model, cores, torch threads, the load average, torch's version, and the GPU's name when the device is
+    CUDA: what every reported timing is read beside."""
+    import torch
+
     info = {
         "cpu": cpu_model(),
         "cores": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
+        "load_average": load_average(),
         "torch": torch.__version__,
         "python": platform.python_version(),
         "device": str(device or "cpu"),

@@ -16,14 +16,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from paths import OA
+from paths import OA, needs_oa
 
 import mpdiff
 from mpdiff.cli import main
 
 DEMO = "trajectroy_01"  # the demonstration that gets broken
 
-pytestmark = pytest.mark.skipif(not OA.is_dir(), reason=f"{OA} (the OA demonstrations) is not here")
+pytestmark = needs_oa
 
 
 def _copy_demos(root: Path, n: int = 3) -> Path:
@@ -147,8 +147,17 @@ def _two_arrays(root: Path) -> tuple[Path, list[str]]:
     return root, [str(root / DEMO / "action.npz"), "exactly one array", "found 2"]
 
 
+def _different_width(root: Path) -> tuple[Path, list[str]]:
+    """One demonstration's action has 4 columns where the others have 2."""
+    _copy_demos(root)
+    action = _arr(root / DEMO / "action.npz")
+    np.savez(root / DEMO / "action.npz", np.concatenate([action, action], axis=1))
+    return root, [str(root / DEMO / "action.npz"), "(4,) per step", "(2,)", "trajectroy_00"]
+
+
 BROKEN = [
     pytest.param(_empty, id="empty-folder"),
+    pytest.param(_different_width, id="different-width"),
     pytest.param(_no_demo_folders, id="no-demo-subfolders"),
     pytest.param(_missing_key, id="missing-key"),
     pytest.param(_different_lengths, id="different-lengths"),
@@ -176,6 +185,11 @@ def test_train_on_broken_data_exits_2_naming_the_file(tmp_path: Path, capsys, bu
 def test_info_on_broken_data_exits_2_naming_the_file(tmp_path: Path, capsys, build) -> None:
     data, needles = build(tmp_path / "data")
     _one_error_line(capsys, ["info", str(data), "--task", "oa"], *needles)
+
+
+def test_info_on_a_run_directory_says_what_it_is(runs: dict[str, Path], capsys) -> None:
+    line = _one_error_line(capsys, ["info", str(runs["mpd"])], str(runs["mpd"]), "a training run", "mpdiff eval")
+    assert len(line) < 300
 
 
 def test_missing_data_folder(tmp_path: Path, capsys) -> None:

@@ -1,10 +1,12 @@
 """The command line: exit statuses, one-line errors, and the latency table."""
 
 import json
+import re
 import subprocess
 import sys
 
 import pytest
+from paths import needs_oa
 
 from mpdiff.cli import main
 
@@ -24,6 +26,34 @@ def test_bad_usage_exits_2_with_one_line(args: list[str], needle: str) -> None:
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0] and "Traceback" not in result.stderr
+
+
+def test_usage_errors_name_the_command_once_and_no_internal_names(capsys) -> None:
+    assert main(["train", "--steps", "x"]) == 2
+    line = capsys.readouterr().err.strip()
+    assert line == "mpdiff: error: train: argument --steps: expected a whole number >= 1, got 'x'"
+    assert main(["quickstart", "--task", "oa", "--out", "unused"]) == 2  # no expert: it needs --data
+    assert "--data" in capsys.readouterr().err
+
+
+def test_version_and_the_top_level_help_point_the_way(capsys) -> None:
+    from mpdiff import __version__
+
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"mpdiff {__version__}"
+    assert main(["--help"]) == 0
+    text = capsys.readouterr().out
+    assert "mpdiff quickstart" in text and "examples:" in text and "COMMAND --help" in text
+
+
+def test_no_help_text_cites_a_document_outside_the_repository(capsys) -> None:
+    from mpdiff.cli import COMMANDS
+
+    for command in COMMANDS:
+        assert main([command, "--help"]) == 0
+        text = capsys.readouterr().out
+        assert "design.md" not in text and "reference-" not in text and not re.search(r"\bissue", text, re.I), command
+        assert max(len(line) for line in text.splitlines()) <= 100, command  # wrapped to the terminal
 
 
 def test_help_explains_every_option() -> None:
@@ -47,6 +77,7 @@ def test_latency_writes_a_table_and_json(tmp_path, capsys) -> None:
     assert data["machine"]["cores"] >= 1
 
 
+@needs_oa
 def test_train_overrides_top_level_policy_fields(tmp_path, capsys) -> None:
     from paths import OA
 
@@ -60,3 +91,27 @@ def test_train_overrides_top_level_policy_fields(tmp_path, capsys) -> None:
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "t_bogus: unknown option" in err[0]
     assert main([*base, "--t_pred", "--out", str(tmp_path / "bad")]) == 2  # no value
+
+
+def test_every_computing_command_takes_threads_and_sets_them_before_torch(monkeypatch) -> None:
+    import os
+
+    import torch
+
+    from mpdiff.cli import _build_parser
+    from mpdiff.runtime import DEFAULT_THREADS, machine_info, set_threads
+
+    sub = next(a for a in _build_parser()._actions if a.__class__.__name__ == "_SubParsersAction")
+    for command in ("train", "eval", "demos", "quickstart", "latency"):
+        threads = next(a for a in sub.choices[command]._actions if "--threads" in a.option_strings)
+        assert threads.default == DEFAULT_THREADS == 1, command
+    monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", "7")
+    before = torch.get_num_threads()
+    try:
+        assert set_threads(2) == 2 and torch.get_num_threads() == 2
+        assert os.environ["OMP_NUM_THREADS"] == "2" and os.environ["OMP_WAIT_POLICY"] == "PASSIVE"
+        info = machine_info()
+        assert info["torch_threads"] == 2 and info["load_average"] is not None
+    finally:
+        torch.set_num_threads(before)

@@ -3,6 +3,7 @@
 import json
 
 import pytest
+from paths import needs_oa
 
 from mpdiff.config import apply_overrides, from_dict, parse_override, to_dict
 from mpdiff.errors import InputError
@@ -37,6 +38,7 @@ def test_override_needs_key_and_value() -> None:
         parse_override("--net.d_model")
 
 
+@needs_oa
 def test_the_run_config_records_the_data_folder_as_an_absolute_path(tmp_path, monkeypatch) -> None:
     # `mpdiff train --resume RUN` from another folder must find the demonstrations again
     import os
@@ -50,6 +52,7 @@ def test_the_run_config_records_the_data_folder_as_an_absolute_path(tmp_path, mo
     assert cfg.data == str(OA.resolve())
 
 
+@needs_oa
 @pytest.mark.parametrize("preset", ["paper", "cpu", "tiny"])
 @pytest.mark.parametrize("policy", ["mpd", "beso", "dp_t", "dp_c"])
 def test_obstacle_avoidance_presets_follow_the_authors(policy: str, preset: str) -> None:

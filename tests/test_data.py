@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from paths import OA
+from paths import OA, needs_oa
 
 from mpdiff.cli import main
 from mpdiff.data.demos import load_demo, load_demos
@@ -30,7 +30,7 @@ T_OBS, T_PRED = 3, 12
 WINDOW = T_OBS + T_PRED - 1  # 14
 KEYS = ("agent_pos", "action")
 
-pytestmark = pytest.mark.skipif(not OA.is_dir(), reason=f"{OA} (the OA demonstrations) is not here")
+pytestmark = needs_oa
 
 
 def _raw(folder: Path, key: str) -> np.ndarray:

@@ -6,6 +6,7 @@ import re
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from paths import OA, needs_oa
 
 import mpdiff.envs
 from mpdiff.data.demos import load_demo
@@ -21,12 +22,6 @@ from mpdiff.envs.oa import (
     mode_codes,
     mode_index,
 )
-
-try:
-    from paths import OA
-except RuntimeError:  # the demonstrations are not beside the checkout
-    OA = None
-needs_data = pytest.mark.skipif(OA is None, reason="the obstacle-avoidance demonstrations are missing")
 
 # Five demonstrations with five different recorded modes (benchmarks/oa_replay.py replays all 74).
 REPLAYED = ("trajectroy_00", "trajectroy_13", "trajectroy_29", "trajectroy_57", "trajectroy_88")
@@ -226,7 +221,7 @@ def test_mode_index_of_dataset_codes() -> None:
     assert [mode_index(c) for c in codes] == list(range(24))  # one index per code, in the documented order
 
 
-@needs_data
+@needs_oa
 def test_recorded_mode_codes_are_reproduced_from_the_recorded_positions() -> None:
     folders = sorted(p for p in OA.iterdir() if p.name.startswith("trajectroy_"))
     assert len(folders) == 74
@@ -238,7 +233,7 @@ def test_recorded_mode_codes_are_reproduced_from_the_recorded_positions() -> Non
     assert finals == set(range(24))  # reference-mpd.md §6.4: the demos cover all 24 modes
 
 
-@needs_data
+@needs_oa
 @pytest.mark.parametrize("name", REPLAYED)
 def test_replaying_a_demonstration_reproduces_it(env: ObstacleAvoidanceEnv, name: str) -> None:
     demo = load_demo(OA / name, keys=["action", "agent_pos", "mode"]).arrays

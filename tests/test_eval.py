@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 from envfactories import SHORT, hangs_on_second_episode, short_env
+from paths import needs_oa
 
 from mpdiff.cli import main
 from mpdiff.data.spec import DatasetSpec
@@ -76,12 +77,32 @@ def test_a_rollout_records_exactly_what_the_demonstrator_records() -> None:
     assert all(r == 1.0 for k, r in ratios.items() if not k.startswith("hr_")), ratios
 
 
-def test_demonstrations_against_themselves_give_ratios_of_one(tmp_path: Path) -> None:
+def _shrunk(src: Path, dst: Path, positions: tuple[str, ...], velocities: tuple[str, ...] = ()) -> Path:
+    """A copy of the demonstrations in `src` whose motion is half as large: each position key moved halfway back
+    to the demonstration's first row of `positions[0]`, each velocity key halved. Every motion metric of the copy
+    is then exactly half the original's (they are all homogeneous of degree 1 in the motion), the length alike."""
+    for folder in sorted(p for p in src.iterdir() if p.is_dir()):
+        (dst / folder.name).mkdir(parents=True)
+        arrays = {f.stem: np.load(f)["arr_0"] for f in folder.glob("*.npz")}
+        for key in positions:
+            origin = arrays[key][:1] if key != "action" else arrays[positions[0]][:1]
+            arrays[key] = origin + 0.5 * (arrays[key] - origin)
+        for key in velocities:
+            arrays[key] = 0.5 * arrays[key]
+        for key, value in arrays.items():
+            np.savez(dst / folder.name / f"{key}.npz", value)
+    return dst
+
+
+def test_demonstrations_against_a_reference_half_as_large_give_ratios_of_two(tmp_path: Path) -> None:
     record_demos("btm", 2, tmp_path / "d", seed=3, workers=1, progress=False)
-    result = evaluate_demos(tmp_path / "d", "btm", t_act=5, control_hz=50)
+    ref = _shrunk(tmp_path / "d", tmp_path / "ref", ("left_pd_state", "right_pd_state", "left_tip", "right_tip"),
+                  ("tissue_velocities",))
+    result = evaluate_demos(tmp_path / "d", "btm", ref, t_act=5, control_hz=50)
     assert result["demos"] == 2
-    assert {k: v for k, v in result["relative_to_reference"].items() if v is not None} == \
-        {k: 1.0 for k, v in result["relative_to_reference"].items() if v is not None}
+    ratios = {k: v for k, v in result["relative_to_reference"].items() if v is not None}
+    assert ratios.pop("episode_length") == 1.0 and len(ratios) == 12  # path, 4 motion, tissue, join, 5 hr_*
+    assert all(v == pytest.approx(2.0, rel=1e-9) for v in ratios.values()), ratios
     assert result["metrics"]["tissue_acceleration"] > 0 and result["metrics"]["hr_true_jerk"] > 0
 
 
@@ -208,14 +229,54 @@ def test_bad_eval_inputs_exit_2_with_one_line(run: Path, tmp_path: Path, capsys:
         assert main(argv) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("mpdiff: error:"), (argv, err)
+    # a BTM run on RT (both at 10 Hz): RT does not observe what the policy reads
+    assert main(["eval", str(run), "--task", "rt", "--episodes", "1", "--workers", "1", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "task rt does not observe left_pd_state" in err[0], err
     assert not (run / "eval").exists()
 
 
+@needs_oa
 def test_the_human_demonstrations_measured_against_themselves(tmp_path: Path) -> None:
     from paths import OA
 
-    assert main(["eval-demos", str(OA), "--task", "oa", "--t-act", "12", "--out", str(tmp_path / "oa.json")]) == 0
+    ref = _shrunk(OA, tmp_path / "ref", ("agent_pos", "action"))  # shrunk towards the start: inside the workspace
+    assert main(["eval-demos", str(OA), "--task", "oa", "--t-act", "12", "--relative-to", str(ref), "--out",
+                 str(tmp_path / "oa.json")]) == 0
     result = json.loads((tmp_path / "oa.json").read_text())
     assert result["demos"] == 74
-    ratios = [v for v in result["relative_to_reference"].values() if v is not None]
-    assert len(ratios) == 7 and all(v == 1.0 for v in ratios)  # no tissue metric on oa
+    ratios = {k: v for k, v in result["relative_to_reference"].items() if v is not None}
+    assert ratios.pop("episode_length") == 1.0 and len(ratios) == 6  # no tissue metric on oa
+    assert ratios.pop("path_length") == pytest.approx(2.0, rel=1e-6)  # float32 data
+    # the commanded state is the action clipped to the workspace, which some human actions leave and their
+    # shrunk copies less so: the motion ratios are 2 to within 0.4 % (measured 2.001-2.0035)
+    assert all(v == pytest.approx(2.0, rel=4e-3) for v in ratios.values()), ratios
+
+
+def test_an_older_runs_relative_data_path_is_found_from_another_folder(tmp_path: Path, monkeypatch) -> None:
+    # quickstart runs recorded `quickstart/data-btm`, relative to the folder they were started in
+    from mpdiff.eval.evaluate import run_data
+
+    (tmp_path / "quickstart" / "data-btm").mkdir(parents=True)
+    run = tmp_path / "quickstart" / "run-btm-mpd"
+    run.mkdir()
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    found, tried = run_data(run, "quickstart/data-btm")
+    assert found == tmp_path / "quickstart" / "data-btm" and tried[0] == "quickstart/data-btm"
+    missing, tried = run_data(run, "gone/data")
+    assert missing == Path("gone/data") and str(run / "gone/data") in tried and len(tried) > 3
+
+
+def test_eval_does_not_replace_an_earlier_result_without_force(run: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "r.json"
+    argv = ["eval", str(run), "--task", "btm", "--episodes", "1", "--workers", "1", "--no-progress", "--out", str(out)]
+    assert main(argv) == 0
+    first = out.read_bytes()
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(out) in err[0] and "--force" in err[0], err
+    assert out.read_bytes() == first
+    assert main([*argv, "--force"]) == 0

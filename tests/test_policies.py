@@ -241,3 +241,14 @@ def test_mpd_conditions_per_level_give_the_same_chunks(backbone: str) -> None:
             den, _ = policy.denoise(x, torch.full((3,), s), obs, pos, vel)
             x = x + (x - den) / s * (sigmas[i + 1].item() - s)
     torch.testing.assert_close(chunk, x, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["mpd", "beso", "dp_t", "dp_c"])
+def test_predict_then_train_on_a_fresh_policy(name: str) -> None:
+    # caches filled under predict's inference mode (MPD's ProDMP basis) must not leak into training
+    policy = mpdiff.make_policy(name, obs_dim=3, action_dim=2, preset="tiny")
+    batch = {"obs": torch.randn(4, 3, 3), "action": torch.randn(4, policy.config.window, 2),
+             "init_pos": torch.zeros(4, 2), "init_vel": torch.zeros(4, 2)}
+    policy.predict(batch["obs"], batch["init_pos"], batch["init_vel"])
+    policy.compute_loss(batch).backward()
+    assert all(p.grad is not None for p in policy.parameters() if p.requires_grad)

@@ -1,8 +1,10 @@
 """The registries are the one home of their facts: gymnasium, the command line and the envs agree with them."""
 
 import argparse
+import re
 
 import gymnasium
+import numpy as np
 import pytest
 
 import mpdiff.envs
@@ -36,8 +38,8 @@ def test_every_task_option_of_the_command_line_lists_the_registry() -> None:
     choices = _task_choices(_build_parser())
     assert set(choices) == {"train", "info", "eval", "eval-demos", "demos", "quickstart"}
     for command, names in choices.items():
-        # recording needs a scripted demonstrator
-        assert names == (EXPERT_TASKS if command in ("demos", "quickstart") else tuple(TASKS)), command
+        # recording needs a scripted demonstrator (quickstart takes --data for the others)
+        assert names == (EXPERT_TASKS if command == "demos" else tuple(TASKS)), command
     assert set(EXPERT_TASKS) == {n for n, t in TASKS.items() if t.expert is not None} and "oa" not in EXPERT_TASKS
 
 
@@ -73,3 +75,30 @@ def test_the_policy_names_of_the_command_line_are_the_registrys() -> None:
     for command in ("train", "quickstart"):
         policy = next(a for a in sub.choices[command]._actions if "--policy" in a.option_strings)
         assert tuple(policy.choices) == POLICY_NAMES
+
+
+def _documented_observations(doc: str) -> dict[str, tuple[int, ...]]:
+    """key -> shape from the docstring's observation table (a row may name several keys: "a, b")."""
+    section = doc.split("## Observation Space")[1].split("\n## ")[0]
+    rows = re.findall(r"^\| ([\w, ]+) \| \((\d+),\) \|", section, re.M)
+    return {key.strip(): (int(n),) for keys, n in rows for key in keys.split(",")}
+
+
+def _documented_action_box(doc: str) -> tuple[list[float], list[float]]:
+    section = doc.split("## Action Space")[1].split("\n## ")[0]
+    rows = re.findall(r"^\| \d \| [^|]+ \| \[([-\d.]+), ([-\d.]+)\] \|", section, re.M)  # a table (BTM)
+    if not rows:  # or prose: "clipped to [a, b] x [c, d] x ..." (RT)
+        rows = re.findall(r"\[([-\d.]+), ([-\d.]+)\]", section.split("clipped to")[1].split(";")[0])
+    return [float(lo) for lo, _ in rows], [float(hi) for _, hi in rows]
+
+
+@pytest.mark.parametrize("name", ["btm", "rt"])
+def test_the_env_docstring_tables_match_the_spaces(name: str) -> None:
+    task = TASKS[name]
+    module = __import__(task.entry_point.split(":")[0], fromlist=["__doc__"])
+    env = task.env_class()()
+    assert _documented_observations(module.__doc__) == {k: s.shape for k, s in env.observation_space.spaces.items()}
+    low, high = _documented_action_box(module.__doc__)
+    np.testing.assert_array_equal(low, env.action_space.low)
+    np.testing.assert_array_equal(high, env.action_space.high)
+    env.close()

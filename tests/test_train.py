@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from paths import OA
+from paths import OA, needs_oa
 
 import mpdiff
 from mpdiff.data.demos import load_demo
@@ -49,6 +49,7 @@ def run(tmp_path_factory) -> Path:
     return out
 
 
+@needs_oa
 def test_run_directory_holds_config_metrics_plot_and_checkpoints(run: Path) -> None:
     for name in ("config.json", "normalizer.json", "metrics.jsonl", "loss.png"):
         assert (run / name).stat().st_size > 0
@@ -63,6 +64,7 @@ def test_run_directory_holds_config_metrics_plot_and_checkpoints(run: Path) -> N
     assert config["policy"]["prodmp"]["num_basis"] == 12 and abs(config["policy"]["dt"] - 1 / 30) < 1e-12
 
 
+@needs_oa
 def test_loaded_agent_acts_in_raw_units_within_the_demonstrations(run: Path) -> None:
     agent = mpdiff.load(run)
     demo = load_demo(OA / "trajectroy_00")
@@ -76,6 +78,7 @@ def test_loaded_agent_acts_in_raw_units_within_the_demonstrations(run: Path) -> 
     assert np.linalg.norm(chunk[0] - window["action"][1]) < 0.05  # metres; the arm moves < 1 cm per step here
 
 
+@needs_oa
 def test_sigkill_then_resume_reproduces_the_uninterrupted_losses(tmp_path: Path) -> None:
     args = ["--policy", "mpd", "--steps", "300", "--checkpoint-every", "25", "--train.log_every=5",
             "--train.val_every=50"]
@@ -104,6 +107,7 @@ def test_sigkill_then_resume_reproduces_the_uninterrupted_losses(tmp_path: Path)
     assert [r["loss"] for r in records(straight, "val")] == [r["loss"] for r in records(killed, "val")]
 
 
+@needs_oa
 def test_two_process_data_parallel_training(tmp_path: Path) -> None:
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -118,6 +122,7 @@ def test_two_process_data_parallel_training(tmp_path: Path) -> None:
     mpdiff.load(out)  # rank 0 wrote a complete run
 
 
+@needs_oa
 def test_an_eval_hook_chooses_the_best_checkpoint_instead_of_the_validation_loss(tmp_path: Path) -> None:
     cfg, demos = resolve_config(str(OA), "mpd", "tiny", "oa", 8, {"train.eval_every": 50, "train.val_every": 25},
                                 steps=150)
@@ -148,6 +153,7 @@ def test_the_selection_score_needs_success_and_modes() -> None:
     assert score(12, 48, None) == 0.25  # no modes (BTM, RT): the success rate
 
 
+@needs_oa
 def test_train_with_a_task_selects_by_closed_loop_success(tmp_path: Path) -> None:
     out = tmp_path / "run"
     result = subprocess.run([*TRAIN, "--policy", "mpd", "--steps", "100", "--train.eval_every=100",

@@ -124,6 +124,9 @@ def demo_folders(root: Path) -> list[Path]:
     root = Path(root)
     if not root.is_dir():
         raise InputError(f"{root}: no such data folder")
+    if (root / "config.json").is_file() and (root / "checkpoints").is_dir():
+        raise InputError(f"{root}: a training run, not a folder of demonstrations; its data folder is in its "
+                         f"config.json, and `mpdiff eval {root} --task TASK` or `mpdiff report {root}` read the run")
     folders = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
     folders = [p for p in folders if any(q.suffix == ".npz" for q in p.iterdir())]
     if not folders:
@@ -141,4 +144,15 @@ def load_demos(root: Path, keys: list[str] | None = None, image_keys: tuple[str,
         if num_demos > len(folders):
             raise InputError(f"--num-demos: {root} holds {len(folders)} demonstrations, asked for {num_demos}")
         folders = folders[:num_demos]
-    return [load_demo(f, keys, image_keys) for f in folders]
+    demos = [load_demo(f, keys, image_keys) for f in folders]
+    first = demos[0]
+    for demo in demos[1:]:  # one width per key: a policy's layers are sized by the first demonstration
+        for key, array in demo.arrays.items():
+            if key in first.arrays and array.shape[1:] != first.arrays[key].shape[1:]:
+                raise InputError(f"{demo.path / key}.npz: {key} has shape {_per_step(array)} per step, but "
+                                 f"{_per_step(first.arrays[key])} in {first.path.name}")
+    return demos
+
+
+def _per_step(array: np.ndarray) -> str:
+    return "(" + ", ".join(map(str, array.shape[1:])) + (",)" if array.ndim == 2 else ")")

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import subprocess
 import time
 from collections.abc import Callable
@@ -56,15 +57,32 @@ def mode_summary(records: list[dict]) -> dict:
             "modes": {str(m): modes.count(m) for m in sorted(set(modes))}}
 
 
-def demo_metrics(agent: Agent, run: dict, view: TaskView, t_act: int, per_step: int | None) -> tuple[dict, dict]:
+def run_data(run_dir: Path | None, data: str) -> tuple[Path, list[str]]:
+    """The run's training data folder: `data` as recorded (absolute since 2026-12-17); a relative path of an
+    older run is tried from the working directory, then from the run directory and each folder above it.
+    Returns the first that exists (else the recorded one) and the paths tried."""
+    path = Path(data)
+    candidates = [path]
+    if not path.is_absolute() and run_dir is not None:
+        run_dir = run_dir.resolve()
+        candidates += [folder / path for folder in (run_dir, *run_dir.parents)]
+    for candidate in candidates:
+        if candidate.is_dir():
+            return candidate, [str(c) for c in candidates[: candidates.index(candidate) + 1]]
+    return path, [str(c) for c in candidates]
+
+
+def demo_metrics(agent: Agent, run: dict, view: TaskView, t_act: int, per_step: int | None,
+                 run_dir: Path | None = None) -> tuple[dict, dict]:
     """Metrics of the run's training demonstrations (the same split as training, from the run's config.json
-    `run`) and their tool-tip paths."""
-    data, num, seed = Path(run["data"]), run.get("num_demos"), run["train"]["seed"]
+    `run`; `run_dir` helps find an older run's relative data path) and their tool-tip paths."""
+    num, seed = run.get("num_demos"), run["train"]["seed"]
     keys = sorted(set(view.needs) | set(agent.spec.stored_keys))
+    data, tried = run_data(run_dir, run["data"])
     try:
         demos = load_demos(data, keys, (), num)
     except InputError as e:
-        return {"data": str(data), "error": str(e)}, {}
+        return {"data": str(data), "error": str(e) + (f" (tried {', '.join(tried)})" if len(tried) > 1 else "")}, {}
     train, _ = split_demos(demos, agent.spec.val_fraction, seed)
     records, paths, modes = [], {}, []
     for i, demo in enumerate(train):
@@ -139,20 +157,24 @@ def policy_latency(agent: Agent, episode: Episode, view: TaskView, per_step: int
 
 def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = None, *, checkpoint: str = "best",
              device: str | torch.device = "cpu", progress: bool = True, latency_calls: int = 200,
-             make_env: Callable | None = None, on_chunk: Callable | None = None) -> dict:
+             make_env: Callable | None = None, on_chunk: Callable | None = None, force: bool = False) -> dict:
     """Evaluate a run and write the result files (module docstring); returns the result dict.
-    `out` defaults to RUN/eval/TASK.json."""
+    `out` defaults to RUN/eval/TASK.json; an existing result is replaced (with its videos) only with `force`."""
     run_dir = Path(run_dir)
     agent = load(run_dir, checkpoint, device)
     view = task_view(cfg.task)
     out = Path(out) if out is not None else run_dir / "eval" / f"{cfg.task}.json"
     if out.suffix != ".json":
         raise InputError(f"--out: expected a .json path, got {out}")
+    if out.exists() and not force:
+        raise InputError(f"{out}: a result is already there; pass --force to replace it or --out another file")
     stem = out.with_suffix("")
     t_act = cfg.t_act or agent.policy.config.t_act
     per_step = setpoints_per_step(cfg.control_hz, view.dt)
     config = json.loads((run_dir / "config.json").read_text())
     video_dir = Path(f"{stem}.videos")
+    if video_dir.is_dir():  # the videos of the result being replaced
+        shutil.rmtree(video_dir)
     kept = {"success": 0, "failure": 0}
     fps = round(1 / view.dt)
 
@@ -173,7 +195,7 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
     successes = sum(r["success"] for r in records)
     rate, low, high = success_interval(successes, len(records))
 
-    demos, demo_paths = demo_metrics(agent, config, view, t_act, per_step)
+    demos, demo_paths = demo_metrics(agent, config, view, t_act, per_step, run_dir)
     paths |= demo_paths
     relative = relative_to(summary, demos["metrics"]) if "metrics" in demos else None
     # The demonstrations are all successes; failed episodes run to the time limit and weigh on sums.
@@ -254,8 +276,10 @@ def format_result(result: dict) -> str:
             lines.append(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")
     if result.get("latency_ms"):
         lat = result["latency_ms"]
+        machine = result["machine"]
         lines.append(f"  latency (batch 1, agent.act): median {lat['median_ms']:.1f} ms, p95 {lat['p95_ms']:.1f} ms "
-                     f"on {result['machine']['cpu']}")
+                     f"on {machine['cpu']}, {machine['torch_threads']} torch threads, load average "
+                     f"{machine.get('load_average')}")
     if "error" in (result.get("demos") or {}):
         lines.append(f"  demonstrations not measured: {result['demos']['error']}")
     return "\n".join(lines)

@@ -92,8 +92,3 @@ def mode_entropy(modes: list[int], num_modes: int = MODES_OA) -> float:
     counts = np.bincount(np.asarray(modes, int), minlength=num_modes).astype(np.float64)
     p = counts[counts > 0] / counts.sum()
     return float(0.0 - (p * np.log(p)).sum() / math.log(num_modes))  # 0.0 - x: no -0.0 for one mode
-
-
-def relative(value: float, demos: float) -> float:
-    """A metric relative to the same metric on the demonstrations (nan when the demonstrations' value is 0)."""
-    return value / demos if demos else float("nan")

@@ -200,6 +200,11 @@ class _Loop:
             if reply is None:
                 continue
             _, obs, frame = reply
+            missing = sorted(k for k in spec.stored_keys if k != spec.action_key and k not in obs)
+            if missing:
+                raise InputError(f"task {self.cfg.task} does not observe {', '.join(missing)}, which the run's policy"
+                                 f" reads (observations here: {', '.join(sorted(obs))}); evaluate the run on the task"
+                                 " it was trained for")
             slot.obs = obs
             start = self.view.commanded(obs)
             slot.history = {k: [np.asarray(obs[k], np.float64)] * self.keep for k in spec.stored_keys
