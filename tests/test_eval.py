@@ -186,7 +186,11 @@ def test_eval_cli_videos_and_report_in_a_browser(run: Path, tmp_path: Path) -> N
     page = write_report(run)
     text = page.read_text()
     assert "<table>" in text and "relative.png" in text and "paths_0.png" in text and "threshold.png" in text
-    assert "btm.videos/" in text
+    # videos copied beside the page, every link relative to it; units, the checkpoint and the rate named
+    assert "src='videos/0_" in text and "src='/" not in text and "src='../" not in text
+    assert (page.parent / "videos").is_dir() and any((page.parent / "videos").glob("*.mp4"))
+    assert "path length (mm)" in text and "training demos" in text and "Checkpoint <code>" in text
+    assert "executed at the task's control rate; 2 workers" in text
     for png in ("relative.png", "paths_0.png", "threshold.png", "loss.png"):
         assert (page.parent / png).stat().st_size > 10_000
     assert main(["eval", str(run), "--task", "btm", "--control-hz", "33", "--out", str(out)]) == 2

@@ -11,21 +11,27 @@ from __future__ import annotations
 
 import html
 import json
-import os
+import shutil
 from pathlib import Path
 
 import numpy as np
 
 from mpdiff.errors import InputError
-from mpdiff.eval.measure import MOTION
+from mpdiff.eval.measure import HIGH_RATE, MOTION
 from mpdiff.io import write_bytes_atomic
 
-BAR_METRICS = ("tissue_acceleration", "instrument_jerk", "instrument_energy", "path_length", "episode_length",
-               "true_jerk", "chunk_join_velocity_jump", "hr_instrument_jerk", "hr_true_jerk")
-LABELS = {"tissue_acceleration": "tissue accel.", "instrument_jerk": "instrument jerk",
-          "instrument_energy": "instrument energy", "path_length": "path length", "episode_length": "episode length",
-          "true_jerk": "true jerk", "chunk_join_velocity_jump": "chunk-join jump",
-          "hr_instrument_jerk": "jerk (high rate)", "hr_true_jerk": "true jerk (high rate)"}
+# One order for the chart and both tables: every metric an evaluation reports.
+METRICS = (*MOTION, "chunk_join_velocity_jump", *HIGH_RATE)
+_BASE_LABELS = {"episode_length": "episode length", "path_length": "path length",
+                "instrument_acceleration": "instrument accel.", "instrument_energy": "instrument energy",
+                "instrument_jerk": "instrument jerk", "true_jerk": "true jerk", "tissue_acceleration": "tissue accel.",
+                "chunk_join_velocity_jump": "chunk-join jump"}
+# q is the commanded state normalised to [-1, 1] over the action box, so its derivatives are in 1/s^n
+_BASE_UNITS = {"episode_length": "steps", "path_length": "mm", "instrument_acceleration": "1/s²",
+               "instrument_energy": "1/s²", "instrument_jerk": "1/s³", "true_jerk": "1/s³",
+               "tissue_acceleration": "mm/s²", "chunk_join_velocity_jump": "1/s"}
+LABELS = _BASE_LABELS | {f"hr_{k}": f"{v} (high rate)" for k, v in _BASE_LABELS.items()}
+UNITS = _BASE_UNITS | {f"hr_{k}": v for k, v in _BASE_UNITS.items()}
 
 
 def find_runs(root: Path) -> list[Path]:
@@ -87,7 +93,7 @@ def _finish(fig, ax, path: Path, title: str) -> bool:  # noqa: ANN001
 def relative_bars(results: list[dict], path: Path) -> bool:
     """Grouped bars of each motion metric relative to the demonstrations, log scale, 1 = as the demos."""
     rows = [r for r in results if r.get("relative_to_demos")]
-    metrics = [m for m in BAR_METRICS if any((r["relative_to_demos"] or {}).get(m) for r in rows)]
+    metrics = [m for m in METRICS if any((r["relative_to_demos"] or {}).get(m) for r in rows)]
     if not rows or not metrics:
         return False
     plt = _plt()
@@ -237,18 +243,19 @@ def _fmt(v: object, digits: int = 3) -> str:
 
 
 def _table(results: list[dict]) -> str:
-    head = ["run", "task", "policy", "preset", "training steps", "demos", "episodes", "success (95 % CI)",
-            "latency median / p95 (ms)"] + [LABELS.get(m, m.replace("_", " ")) + " (rel.)" for m in MOTION]
+    shown = [m for m in METRICS if any((r.get("relative_to_demos") or {}).get(m) is not None for r in results)]
+    head = ["run", "task", "policy", "preset", "checkpoint (step)", "training demos", "episodes",
+            "success (95 % CI)", "latency median / p95 (ms)"] + [f"{LABELS[m]} (ratio)" for m in shown]
     rows = []
     for r in results:
         low, high = r["success_interval"]
         lat = r.get("latency_ms") or {}
         rel = r.get("relative_to_demos") or {}
-        cells = [r["_run"].name, r["task"], r["policy"], r["preset"], r["training_steps"],
+        cells = [r["_run"].name, r["task"], r["policy"], r["preset"], f"{r['checkpoint']} ({r['training_steps']})",
                  (r.get("demos") or {}).get("used"), r["episodes"],
                  f"{r['success_rate']:.0%} ({low:.0%}-{high:.0%})",
                  f"{_fmt(lat.get('median_ms'))} / {_fmt(lat.get('p95_ms'))}" if lat else "-"] + [rel.get(m)
-                                                                                                 for m in MOTION]
+                                                                                                 for m in shown]
         rows.append("<tr>" + "".join(f"<td>{_fmt(c)}</td>" for c in cells) + "</tr>")
     return ("<table><thead><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head) + "</tr></thead><tbody>"
             + "".join(rows) + "</tbody></table>")
@@ -258,12 +265,14 @@ def _metrics_table(result: dict) -> str:
     demo = (result.get("demos") or {}).get("metrics") or {}
     rel = result.get("relative_to_demos") or {}
     ok, rel_ok = result.get("metrics_successful") or {}, result.get("relative_to_demos_successful") or {}
-    rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{_fmt(v, 4)}</td><td>{_fmt(demo.get(k), 4)}</td>"
+    names = [m for m in METRICS if m in result["metrics"]] + [m for m in result["metrics"] if m not in METRICS]
+    rows = "".join(f"<tr><td>{html.escape(LABELS.get(k, k))} ({UNITS.get(k, '-')})</td>"
+                   f"<td>{_fmt(result['metrics'][k], 4)}</td><td>{_fmt(demo.get(k), 4)}</td>"
                    f"<td>{_fmt(rel.get(k))}</td><td>{_fmt(ok.get(k), 4)}</td><td>{_fmt(rel_ok.get(k))}</td></tr>"
-                   for k, v in result["metrics"].items())
+                   for k in names)
     task = "".join(f"<tr><td>{html.escape(k)}</td><td colspan=5>{_fmt(v, 4)}</td></tr>"
                    for k, v in (result.get("task_metrics") or {}).items() if not isinstance(v, dict))
-    return ("<table><thead><tr><th>metric</th><th>all rollouts</th><th>demonstrations</th><th>ratio</th>"
+    return ("<table><thead><tr><th>metric (unit)</th><th>all rollouts</th><th>demonstrations</th><th>ratio</th>"
             "<th>successful rollouts</th><th>ratio</th></tr></thead>"
             f"<tbody>{rows}{task}</tbody></table>")
 
@@ -291,7 +300,12 @@ def write_report(root: Path, out: Path | None = None) -> Path:
                      f"({machine.get('cores')} cores, GPU: {html.escape(str(machine.get('gpu')))}); git commit "
                      f"{html.escape(str(results[0].get('git_commit')))}"
                      f"{' (with local changes)' if results[0].get('git_dirty') else ''}. Ratios divide a metric by"
-                     " the same metric of the run's training demonstrations (1 = as the demonstrations).</p>")
+                     " the same metric of the run's training demonstrations (1 = as the demonstrations; lower is"
+                     " gentler). Training demos: the demonstrations the run trained on, after its validation split."
+                     " Motion metrics are of the commanded state normalised to [-1, 1] over the action box, at the"
+                     " control rate; the high-rate (hr) ones of the setpoint stream a controller follows at the"
+                     " evaluation's setpoint rate, and the demonstrations' of their linear interpolation at that"
+                     " rate, which is what the environment executes for them.</p>")
         parts.append("<h2>Results</h2>" + _table(results))
     else:
         parts.append("<p>No evaluation results yet: run <code>mpdiff eval RUN --task TASK</code>.</p>")
@@ -306,8 +320,14 @@ def write_report(root: Path, out: Path | None = None) -> Path:
         parts.append(f"<h2>{html.escape(title)}</h2><img src='{name}' alt='{html.escape(title)}'>")
     for i, r in enumerate(results):
         parts.append(f"<h2>{html.escape(_label(r))} on {r['task']}</h2>")
-        parts.append(f"<p class=note>{r['episodes']} episodes, seed {r['seed']}, t_act {r['t_act']}, control "
-                     f"{r['control_hz'] or 'at the task rate'} Hz setpoints, {r['workers']} workers, "
+        low, high = r["success_interval"]
+        rate = (f"executed as {r['control_hz']:g} Hz setpoints" if r["control_hz"]
+                else "executed at the task's control rate")
+        workers = f"{r['workers']} worker{'s' if r['workers'] != 1 else ''}"
+        parts.append(f"<p class=note>Checkpoint <code>{html.escape(str(r['checkpoint']))}</code> (step "
+                     f"{r['training_steps']}): success {r['successes']}/{r['episodes']} = {r['success_rate']:.0%} "
+                     f"(95 % interval {low:.0%}-{high:.0%}); reset seeds {r.get('reset_seed', '-')} + i, sampling "
+                     f"seed {r['seed']}; chunks of t_act {r['t_act']} steps {rate}; {workers}, "
                      f"{r['wall_s']:.0f} s; {len(r['failed_episodes'])} episodes failed to run.</p>")
         parts.append(_metrics_table(r))
         if tip_paths(r, out / f"paths_{i}.png"):
@@ -315,10 +335,11 @@ def write_report(root: Path, out: Path | None = None) -> Path:
         if mode_figures(r, out / f"modes_{i}.png"):
             parts.append(f"<img src='modes_{i}.png' alt='modes'>")
         videos = r.get("files", {}).get("videos")
-        if videos:
-            folder = r["_file"].parent / videos
-            for video in sorted(folder.glob("*.mp4")):
-                rel = os.path.relpath(video, out)
+        if videos:  # copied into the report folder, so that it can be moved or zipped whole
+            (out / "videos").mkdir(exist_ok=True)
+            for video in sorted((r["_file"].parent / videos).glob("*.mp4")):
+                rel = f"videos/{i}_{video.name}"
+                shutil.copyfile(video, out / rel)
                 parts.append(f"<figure style='display:inline-block'><video controls muted src='{html.escape(rel)}'>"
                              f"</video><figcaption>{html.escape(video.stem)}</figcaption></figure>")
     parts.append("</body></html>")
