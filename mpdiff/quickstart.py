@@ -68,7 +68,7 @@ def quickstart(out: Path, *, task: str = "btm", policy: str = "mpd", demos: int 
     machine = machine_info()
     print("  time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in times.items())
           + f"; total {sum(times.values()) / 60:.1f} min ({machine['cpu']}, {machine['cores']} cores,"
-          f" {machine['torch_threads']} torch threads, load average {machine['load_average']})")
+          f" torch threads {machine['torch_threads']}, load average {machine['load_average']})")
     print(f"  report: {page.resolve()}")
     return 0
 

@@ -278,7 +278,7 @@ def format_result(result: dict) -> str:
         lat = result["latency_ms"]
         machine = result["machine"]
         lines.append(f"  latency (batch 1, agent.act): median {lat['median_ms']:.1f} ms, p95 {lat['p95_ms']:.1f} ms "
-                     f"on {machine['cpu']}, {machine['torch_threads']} torch threads, load average "
+                     f"on {machine['cpu']}, torch threads {machine['torch_threads']}, load average "
                      f"{machine.get('load_average')}")
     if "error" in (result.get("demos") or {}):
         lines.append(f"  demonstrations not measured: {result['demos']['error']}")
