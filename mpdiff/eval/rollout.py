@@ -63,7 +63,7 @@ class Episode:
     index: int
     seed: int
     rows: dict[str, list] = field(default_factory=dict)  # key -> per-step values (obs before the action, action)
-    infos: list[dict] = field(default_factory=list)  # per step, the INFO_KEYS the env returned
+    infos: list[dict] = field(default_factory=list)  # per step, the task's info_keys as the env returned them
     stream: list[np.ndarray] = field(default_factory=list)  # high-rate setpoints, (M, D) per executed step
     frames: list[np.ndarray] = field(default_factory=list)
     success: bool = False
