@@ -65,9 +65,9 @@ def _positive_int(text: str) -> int:
 
 def _add_threads(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=_positive_int, default=DEFAULT_THREADS, metavar="N",
-                        help="torch threads of this process and the ones it starts; 1 holds up when other jobs share"
-                             " the cores (with 2 on 2 shared cores a job can run many times slower), more can be"
-                             " faster on idle cores. Recorded beside every timing with the load average")
+                        help="torch threads of this process and the ones it starts. 1 holds up when other jobs share"
+                             " the cores; on 2 idle cores 2 trained 1.5x faster, beside one other job 0.8x as fast"
+                             " (docs/experiments/threads.md). Recorded beside every timing with the load average")
 
 
 def _add_latency(sub: argparse._SubParsersAction) -> None:

@@ -14,9 +14,9 @@ if TYPE_CHECKING:
     import torch
 
 DEVICES = ("auto", "cpu", "cuda")
-# torch threads per process unless --threads says otherwise. Two 2-thread jobs on 2 cores, or one beside any other
-# busy process, run many times slower than with one thread each (spinning OpenMP workers wait for a core):
-# benchmarks/threads.py, docs/experiments/threads.md.
+# torch threads per process unless --threads says otherwise: a 2-thread job beside another busy process on 2 cores
+# ran 2.5x slower than with one thread when idle OpenMP threads spin, 1.2x when they sleep (benchmarks/threads.py,
+# docs/experiments/threads.md).
 DEFAULT_THREADS = 1
 
 
