@@ -1,5 +1,6 @@
 """Policies: shapes, argument checks, determinism, and that each one learns a bimodal task and samples both modes."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -14,6 +15,7 @@ POLICIES = ["mpd", "beso", "dp_t", "dp_c"]
 VARIANTS = {name: (name, {}) for name in POLICIES}
 VARIANTS["mpd_mlp"] = ("mpd", {"backbone": "mlp", "condition_on_init": True})
 VARIANTS["mpd_unet"] = ("mpd", {"backbone": "unet", "condition_on_init": True})
+VARIANTS["mpd_edm"] = ("mpd", {"precond": "edm", "loss_weighting": "edm"})
 def train(policy: mpdiff.policies.base.Policy, steps: int, seed: int = 0) -> list[float]:
     c = policy.config
     g = torch.Generator().manual_seed(seed)
@@ -194,6 +196,39 @@ def test_mpd_flat_readout_maps_every_action_token_linearly_to_the_parameters() -
     torch.testing.assert_close(params, features["h"].flatten(1) @ net.head.weight.T)
     with pytest.raises(ValueError, match="readout must be 'last' or 'flat'"):
         mpdiff.make_policy("mpd", obs_dim=3, action_dim=2, preset="tiny", overrides={"readout": "all"})
+
+
+@pytest.mark.parametrize("num_basis", [3, 12])
+def test_mpd_edm_preconditioning_skips_through_the_prodmp_fit_of_the_noisy_chunk(num_basis: int) -> None:
+    # precond edm: D = b + c_skip P (x - b) + c_out H F, with b the zero-parameter motion from the start, H the
+    # parameters' position basis and P its projection; checked with F = 0 (the bias-free head zeroed) against
+    # numpy's least squares. With 12 basis functions on 12 steps P is the identity.
+    policy = mpdiff.make_policy("mpd", obs_dim=2, action_dim=2, preset="tiny",
+                                overrides={"precond": "edm", "prodmp": {"num_basis": num_basis}}).eval()
+    torch.nn.init.zeros_(policy.net.head.weight)
+    obs, x = torch.randn(3, 3, 2), torch.randn(3, 12, 2)
+    pos, vel, sigma = torch.randn(3, 2), torch.randn(3, 2), torch.tensor([0.05, 0.5, 3.0])
+    with torch.no_grad():
+        denoised, params = policy.denoise(x, sigma, obs, pos, vel)
+    prodmp, sd = policy.prodmp, policy.config.diffusion.sigma_data
+    basis, _ = prodmp.basis(prodmp.default_times().numpy())  # (T, N + 3): parameters, then y0 and v0
+    h, h_init = basis[:, : num_basis + 1], basis[:, num_basis + 1:]
+    projection = h @ np.linalg.pinv(h)
+    for i in range(3):
+        b = h_init @ np.stack([pos[i].numpy(), vel[i].numpy()]).astype(np.float64)  # (T, D)
+        c_skip = sd**2 / (sigma[i].item() ** 2 + sd**2)
+        expected = b + c_skip * projection @ (x[i].numpy() - b)
+        np.testing.assert_allclose(denoised[i].numpy(), expected, rtol=1e-4, atol=1e-4)
+    assert torch.equal(prodmp.decode(params, pos, vel), denoised)
+    if num_basis == 12:
+        assert np.allclose(projection, np.eye(12), atol=1e-6)
+    default = mpdiff.make_policy("mpd", obs_dim=2, action_dim=2, preset="tiny").eval()  # the authors': D = decode(F)
+    torch.nn.init.zeros_(default.net.head.weight)
+    with torch.no_grad():
+        torch.testing.assert_close(default.denoise(x, sigma, obs, pos, vel)[0],
+                                   default.prodmp.decode(torch.zeros(3, default.prodmp.num_params), pos, vel))
+    with pytest.raises(ValueError, match="precond must be one of"):
+        mpdiff.make_policy("mpd", obs_dim=2, action_dim=2, preset="tiny", overrides={"precond": "karras"})
 
 
 @pytest.mark.parametrize("name", ["mpd", "beso", "dp_t"])

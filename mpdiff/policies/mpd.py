@@ -1,10 +1,14 @@
 """Movement Primitive Diffusion (paper Sec. III; reference-mpd.md §2-3).
 
-The denoiser D(x; sigma) = decode(F(c_in x, c_noise, obs), init_pos, init_vel) with c_skip = 0 and c_out = 1: the
+The denoiser D(x; sigma) = decode(c_skip fit(x) + c_out F(c_in x, c_noise, obs), init_pos, init_vel): the
 network F outputs ProDMP parameters, and every denoised estimate is a ProDMP trajectory that starts exactly
-at the previous commanded action with its velocity. Training regresses the decoded trajectory onto the
-demonstrated chunk (plain MSE); sampling follows the probability-flow ODE from sigma_max, and the final
-chunk is the ProDMP of the last denoiser call, so it can be re-decoded at any rate.
+at the previous commanded action with its velocity. The authors' preconditioning (`precond: trajectory`) has
+c_skip = 0 and c_out = 1, so F alone must reproduce the chunk at every noise level; `precond: edm` takes EDM's
+c_skip and c_out around fit(x), the least-squares ProDMP parameters of the noisy chunk, so that at low noise F
+only corrects it (D = b + c_skip P (x - b) + c_out H F, with H the parameters' basis, P its projection and b the
+zero-parameter motion from the start). Training regresses the decoded trajectory onto the demonstrated chunk
+(`loss_weighting`); sampling follows the probability-flow ODE from sigma_max, and the final chunk is the ProDMP
+of the last denoiser call, so it can be re-decoded at any rate.
 
 F is the paper's causal transformer (`backbone: transformer`), a FiLM residual MLP over the flattened chunk
 (`backbone: mlp`, nets/mlp.py) or Diffusion Policy's 1-D U-Net with a linear readout (`backbone: unet`,
@@ -19,7 +23,8 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from mpdiff.diffusion.score import DiffusionConfig, ScoreDiffusion
+from mpdiff.diffusion.karras import append_dims
+from mpdiff.diffusion.score import LOSS_WEIGHTINGS, DiffusionConfig, ScoreDiffusion
 from mpdiff.nets.conditions import Cond, conditions_by_level
 from mpdiff.nets.encoders import StateTokens
 from mpdiff.nets.mlp import FiLMMLP, MLPConfig
@@ -46,6 +51,7 @@ class ProDMPConfig:
 
 
 BACKBONES = ("transformer", "mlp", "unet")
+PRECONDS = {"trajectory": "trajectory", "edm": "edm"}  # MPDConfig.precond -> ScoreDiffusion scaling
 
 
 @dataclass(frozen=True)
@@ -60,6 +66,8 @@ class MPDConfig(PolicyConfig):
     unet: UNetConfig = field(default_factory=UNetConfig)
     condition_on_init: bool = False  # also give the network init_pos and init_vel * dt (the ProDMP's start)
     readout: str = "last"  # transformer: the last token (the authors') or "flat" (all tokens) -> ProDMP parameters
+    precond: str = "trajectory"  # trajectory: c_skip 0, c_out 1 (the authors'); edm: EDM's around fit(x) (see above)
+    loss_weighting: str = "none"  # none: MSE of D (the authors'); edm: lambda = 1 / c_out^2 (with precond edm)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -67,6 +75,10 @@ class MPDConfig(PolicyConfig):
             raise ValueError(f"backbone must be one of {BACKBONES}, got {self.backbone!r}")
         if self.readout not in ("last", "flat"):
             raise ValueError(f"readout must be 'last' or 'flat', got {self.readout!r}")
+        if self.precond not in PRECONDS:
+            raise ValueError(f"precond must be one of {sorted(PRECONDS)}, got {self.precond!r}")
+        if self.loss_weighting not in LOSS_WEIGHTINGS:
+            raise ValueError(f"loss_weighting must be one of {LOSS_WEIGHTINGS}, got {self.loss_weighting!r}")
         if self.predict_past:
             raise ValueError("predict_past is not supported by mpd: the ProDMP starts at the previous action")
 
@@ -86,7 +98,7 @@ class MPDPolicy(Policy):
             relative_goal=p.relative_goal, tau=p.tau_factor * c.t_pred * c.dt, weights_scale=p.weights_scale,
             goal_scale=p.goal_scale, num_basis_outside=p.num_basis_outside, auto_scale_basis=p.auto_scale_basis,
         )
-        self.diffusion = ScoreDiffusion(c.diffusion, "trajectory")
+        self.diffusion = ScoreDiffusion(c.diffusion, PRECONDS[c.precond], c.loss_weighting)
         self.encoder = StateTokens(c.obs_dim, c.t_obs)
         cond_dim = self.encoder.out_dim + (2 * c.action_dim if c.condition_on_init else 0)
         if c.backbone == "mlp":
@@ -106,13 +118,11 @@ class MPDPolicy(Policy):
         Returns the denoised chunk (B, t_pred, D) and the ProDMP parameters (B, P)."""
         if cond is None:  # the precomputed condition already holds the state
             state = self._state(state, init_pos, init_vel)
-        params = []
-
-        def network(x_in: Tensor, c_noise: Tensor) -> Tensor:  # F, then the decode: the chunk itself
-            params.append(self.net(x_in, c_noise, state, cond=cond))
-            return self.prodmp.decode(params[0], init_pos, init_vel)
-
-        return self.diffusion.denoise(network, x, sigma), params[0]
+        c_skip, c_out, c_in, c_noise = self.diffusion.scalings(sigma)
+        params = append_dims(c_out, 2) * self.net(append_dims(c_in, x.dim()) * x, c_noise, state, cond=cond)
+        if self.config.precond == "edm":  # the skip lives in parameter space, so D stays a ProDMP
+            params = params + append_dims(c_skip, 2) * self.prodmp.fit(x, init_pos, init_vel)
+        return self.prodmp.decode(params, init_pos, init_vel), params
 
     def _state(self, state: Tensor, init_pos: Tensor, init_vel: Tensor) -> Tensor:
         """The network's condition tokens (B, t_obs, O'): the encoded observations, with condition_on_init also
