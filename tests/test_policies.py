@@ -15,7 +15,6 @@ POLICIES = ["mpd", "beso", "dp_t", "dp_c"]
 VARIANTS = {name: (name, {}) for name in POLICIES}
 VARIANTS["mpd_mlp"] = ("mpd", {"backbone": "mlp", "condition_on_init": True})
 VARIANTS["mpd_unet"] = ("mpd", {"backbone": "unet", "condition_on_init": True})
-VARIANTS["mpd_edm"] = ("mpd", {"precond": "edm", "loss_weighting": "edm"})
 def train(policy: mpdiff.policies.base.Policy, steps: int, seed: int = 0) -> list[float]:
     c = policy.config
     g = torch.Generator().manual_seed(seed)
