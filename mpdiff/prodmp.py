@@ -332,18 +332,34 @@ class ProDMP:
         batch = self._check_inputs(None, init_pos, init_vel, times)
         steps = self.traj_steps if times is None else times.shape[-1]
         check_tensor("traj", traj, (batch, steps, self.num_dof), f"(B, T={steps}, D={self.num_dof})")
-        basis = self._basis_tensor(times, torch.float64, traj.device)[..., :steps, :]  # positions only
-        h, h_init = basis[..., : self.num_basis + 1], basis[..., self.num_basis + 1 :]
+        solve, h_init = self._fit_operator(times, ridge, traj.device)
         init = torch.stack([init_pos, init_vel], dim=1).double()  # (B, 2, D)
         residual = traj.double() - torch.matmul(h_init, init)  # (B, T, D)
-        # Columns scaled to unit norm first, so that the ridge means the same for the tiny weight columns
-        # (peak about 0.01, reference §1.10) as for the goal column.
-        norm = h.norm(dim=-2, keepdim=True).clamp_min(1e-300)  # (..., 1, N + 1)
-        h = h / norm
-        gram = torch.matmul(h.transpose(-1, -2), h) + ridge * torch.eye(h.shape[-1], dtype=torch.float64)
-        theta = torch.linalg.solve(gram, torch.matmul(h.transpose(-1, -2), residual))  # (B, N + 1, D)
-        theta = theta / norm.transpose(-1, -2)
+        theta = torch.matmul(solve, residual)  # (B, N + 1, D)
         return theta.transpose(1, 2).reshape(batch, self.num_params).to(traj.dtype)
+
+    def _fit_operator(self, times: Tensor | None, ridge: float, device: torch.device) -> tuple[Tensor, Tensor]:
+        """Cached float64 (..., N + 1, T) ridge least-squares map and (..., T, 2) initial-state basis of `fit`."""
+        basis = self._basis_tensor(times, torch.float64, device)
+        key = ("fit", ridge, id(basis))
+        cached = self._cache.get(key)
+        if cached is not None and cached[0] is basis:  # the id of a basis still cached, not of a freed one
+            self._cache.move_to_end(key)
+            return cached[1]
+        steps = basis.shape[-2] // 2
+        h, h_init = basis[..., :steps, : self.num_basis + 1], basis[..., :steps, self.num_basis + 1 :]
+        with torch.inference_mode(False):  # as the basis: a map cached by predict() also serves training
+            # Columns scaled to unit norm first, so that the ridge means the same for the tiny weight columns
+            # (peak about 0.01, reference §1.10) as for the goal column.
+            norm = h.norm(dim=-2, keepdim=True).clamp_min(1e-300)  # (..., 1, N + 1)
+            h = h / norm
+            eye = torch.eye(h.shape[-1], dtype=torch.float64, device=device)
+            gram = torch.matmul(h.transpose(-1, -2), h) + ridge * eye
+            solve = torch.linalg.solve(gram, h.transpose(-1, -2)) / norm.transpose(-1, -2)
+        self._cache[key] = (basis, (solve, h_init))
+        if len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        return solve, h_init
 
     def __repr__(self) -> str:
         return (
