@@ -169,6 +169,81 @@ RT = Task(
 )
 
 
+# -- grasp lift touch -----------------------------------------------------------------------------------------------
+
+
+def _glt_view(task: Task) -> TaskView:
+    from mpdiff.envs.glt import CAUTER_HIGH, CAUTER_LOW, GRIPPER_HIGH, GRIPPER_LOW
+    from mpdiff.eval.metrics import tissue_acceleration
+
+    def results(infos: list[dict]) -> dict:  # the phase reached and the hook's distance to the target
+        distances = [float(i["target_distance_mm"]) for i in infos]
+        return {"final_phase": int(infos[-1]["phase"]), "max_phase": max(int(i["phase"]) for i in infos),
+                "closest_target_distance_mm": min(distances)} if infos else {}
+
+    return TaskView(task.name, task.dt, np.concatenate([GRIPPER_LOW, CAUTER_LOW]),
+                    np.concatenate([GRIPPER_HIGH, CAUTER_HIGH]),
+                    state=_concat("gripper_tpsda_state", "cauter_tpsd_state"),
+                    tips=_concat("gripper_tip", "cauter_tip"),
+                    tissue=lambda ep, dt: tissue_acceleration(ep["gallbladder_velocities"], dt),
+                    needs=("gripper_tpsda_state", "cauter_tpsd_state", "gripper_tip", "cauter_tip",
+                           "gallbladder_velocities"), results=results, tissue_key="gallbladder_velocities")
+
+
+GLT = Task(
+    name="glt", env_id="mpdiff/GraspLiftTouch-v0", entry_point="mpdiff.envs.glt:GraspLiftTouchEnv", max_steps=500,
+    dt=0.1,
+    dataset={"obs_keys": ["phase", "gallbladder_state_normalized", "gripper_tpsda_state", "gripper_tpsda_velocity",
+                          "cauter_tpsd_state", "cauter_tpsd_velocity"],
+             "action_key": "action",
+             "velocities": {"gripper_tpsda_velocity": "gripper_tpsda_state",
+                            "cauter_tpsd_velocity": "cauter_tpsd_state"},
+             "normalization": "minmax", "pad_start": 2, "pad_end": 11, "val_fraction": 0.1},
+    view_factory=_glt_view,
+    info_keys=("is_success", "diverged", "torn", "phase", "target_distance_mm"),
+    extras=lambda env: {"gallbladder_velocities": env.unwrapped.node_velocities()},
+    expert="mpdiff.envs.experts.glt:GLTExpert",
+    settle_steps=5,  # the hook stays on the target a little after DONE, as BTM's expert keeps converging
+    action_aliases={"gripper_tpsda_state_action": (0, 5), "cauter_tpsd_state_action": (5, 9)},
+)
+
+
+# -- ligating loop ------------------------------------------------------------------------------------------------
+
+
+def _ll_view(task: Task) -> TaskView:
+    from mpdiff.envs.ll import PTSDC_HIGH, PTSDC_LOW
+    from mpdiff.eval.metrics import tissue_acceleration
+
+    def results(infos: list[dict]) -> dict:  # how much of the band the loop touched, and how closed it was
+        overlaps = [float(i["overlap"]) for i in infos]
+        return {"final_overlap": overlaps[-1], "max_overlap": max(overlaps),
+                "final_closure": float(infos[-1]["closure"])} if infos else {}
+
+    return TaskView(task.name, task.dt, PTSDC_LOW, PTSDC_HIGH, state=_concat("loop_tpsdc_state"),
+                    tips=_concat("loop_tip"), tissue=lambda ep, dt: tissue_acceleration(ep["tissue_velocities"], dt),
+                    needs=("loop_tpsdc_state", "loop_tip", "tissue_velocities"), results=results,
+                    tissue_key="tissue_velocities")
+
+
+LL = Task(
+    name="ll", env_id="mpdiff/LigatingLoop-v0", entry_point="mpdiff.envs.ll:LigatingLoopEnv", max_steps=300,
+    dt=0.1,
+    dataset={"obs_keys": ["cavity_tracking_positions_normalized", "loop_tracking_positions_normalized",
+                          "marking_tracking_positions_normalized", "loop_tpsdc_state", "loop_tpsdc_velocity"],
+             "action_key": "action", "velocities": {"loop_tpsdc_velocity": "loop_tpsdc_state"},
+             "normalization": "minmax", "pad_start": 2, "pad_end": 11, "val_fraction": 0.1},
+    view_factory=_ll_view,
+    info_keys=("is_success", "diverged", "overlap", "closure"),
+    # the tube's vertex velocities for the tissue-acceleration metric, and the tip for the path length (the
+    # observation is the reference's 64 values, which hold neither)
+    extras=lambda env: {"tissue_velocities": env.unwrapped.node_velocities(), "loop_tip": env.unwrapped.tip()},
+    expert="mpdiff.envs.experts.ll:LLExpert",
+    settle_steps=5,  # the expert keeps closing after the first success, as for BTM
+    action_aliases={"loop_tpsdc_state_action": (0, 5)},
+)
+
+
 # -- obstacle avoidance (the MPD authors' scene for their 74 human demonstrations) -----------------------------------
 
 
@@ -203,7 +278,7 @@ OA = Task(
     info_keys=("is_success", "diverged", "mode", "contact"),
 )
 
-TASKS: dict[str, Task] = {t.name: t for t in (BTM, RT, OA)}
+TASKS: dict[str, Task] = {t.name: t for t in (BTM, RT, GLT, LL, OA)}
 EXPERT_TASKS: tuple[str, ...] = tuple(name for name, t in TASKS.items() if t.expert is not None)
 
 

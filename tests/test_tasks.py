@@ -62,8 +62,8 @@ def test_the_env_the_metrics_and_the_dataset_read_one_dt(name: str, tmp_path) ->
 
 
 def test_an_unknown_task_is_named_with_the_known_ones() -> None:
-    with pytest.raises(ValueError, match="unknown task 'glt'; known: btm, rt, oa"):
-        task_view("glt")
+    with pytest.raises(ValueError, match="unknown task 'lc'; known: btm, rt, glt, ll, oa"):
+        task_view("lc")
 
 
 def test_the_policy_names_of_the_command_line_are_the_registrys() -> None:
