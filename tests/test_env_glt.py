@@ -7,21 +7,10 @@ from gymnasium.utils.env_checker import check_env
 from test_tasks import _documented_action_box, _documented_observations
 
 import mpdiff.envs
-from mpdiff.envs import glt
+from mpdiff.envs import glt, glt_scene
 from mpdiff.envs.experts.glt import GLTExpert
-from mpdiff.envs.glt import (
-    DONE,
-    GRASP,
-    LIFT,
-    TARGET_MM,
-    TOUCH,
-    GraspLiftTouchEnv,
-    farthest_points,
-    inside_liver,
-    phase_of,
-    segments_hit_triangles,
-    target_visible,
-)
+from mpdiff.envs.glt import DONE, GRASP, LIFT, TOUCH, GraspLiftTouchEnv, phase_of
+from mpdiff.envs.glt_scene import TARGET_MM, farthest_points, inside_liver, segments_hit_triangles, target_visible
 
 SEED = 3  # the expert succeeds from this reset seed in 58 steps (benchmarks/experts.py --task glt)
 
@@ -89,7 +78,7 @@ def test_reset_starts_in_grasp_with_the_target_hidden_and_the_reference_noise(en
         assert np.all(np.abs(obs["cauter_tpsd_state"] - glt.CAUTER_START) <= glt.PTSD_NOISE)
         assert np.all(np.abs(obs["gallbladder_state_normalized"]) <= 1.0)
     # without the gallbladder in the way the same camera sees the target
-    assert target_visible(glt.CAMERA_MM, TARGET_MM, np.zeros((0, 3, 3)))
+    assert target_visible(glt_scene.CAMERA_MM, TARGET_MM, np.zeros((0, 3, 3)))
 
 
 # -- phases and tests on constructed states ---------------------------------------------------------------------
@@ -117,7 +106,7 @@ def test_visibility_and_ray_tests_on_constructed_triangles() -> None:
 
 
 def test_overlap_and_tracked_points_helpers() -> None:
-    assert inside_liver(np.array([glt.LIVER_CENTRE_MM])).all()
+    assert inside_liver(np.array([glt_scene.LIVER_CENTRE_MM])).all()
     assert inside_liver(np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]])).tolist() == [True, False]  # top at z = 0
     line = np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [10.0, 0, 0]])
     np.testing.assert_array_equal(farthest_points(line, 3), [0, 3, 2])

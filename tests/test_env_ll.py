@@ -12,18 +12,13 @@ import mpdiff.envs
 from mpdiff.envs import ll
 from mpdiff.envs.experts.ll import LLExpert
 from mpdiff.envs.kinematics import tool_pose
-from mpdiff.envs.ll import (
+from mpdiff.envs.ll import CONTACT_MM, MAX_CLOSURE_STEP, START_NOISE, LigatingLoopEnv, band_overlap, is_success
+from mpdiff.envs.ll_scene import (
     BAND_Z_MM,
-    CONTACT_MM,
     LINK_MM,
     LOOP_LINKS,
-    MAX_CLOSURE_STEP,
     RCM,
-    START_NOISE,
     START_PTSD,
-    LigatingLoopEnv,
-    band_overlap,
-    is_success,
     retraction,
     segment_distance,
     tube_points,
