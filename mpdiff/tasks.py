@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -168,6 +168,11 @@ RT = Task(
     action_aliases={"gripper_tpsd_state_action": (0, 4)},
 )
 
+# the same task with a 7.7 mm ring instead of the reference's 5.7 mm (the first version's was nominally 7.7 mm
+# and measured 7.5; mpdiff/envs/rt.py)
+RT_WIDE = replace(RT, name="rt_wide", env_id="mpdiff/RopeThreadingWide-v0",
+                  entry_point="mpdiff.envs.rt:RopeThreadingWideEnv")
+
 
 # -- grasp lift touch -----------------------------------------------------------------------------------------------
 
@@ -278,7 +283,7 @@ OA = Task(
     info_keys=("is_success", "diverged", "mode", "contact"),
 )
 
-TASKS: dict[str, Task] = {t.name: t for t in (BTM, RT, GLT, LL, OA)}
+TASKS: dict[str, Task] = {t.name: t for t in (BTM, RT, RT_WIDE, GLT, LL, OA)}
 EXPERT_TASKS: tuple[str, ...] = tuple(name for name, t in TASKS.items() if t.expert is not None)
 
 

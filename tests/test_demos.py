@@ -74,9 +74,9 @@ def test_rt_demos_thread_the_rope_and_train(tmp_path, capsys) -> None:
         passed = np.array([rope_passed(p, e[:3], normal) for p, e in zip(points, eye, strict=True)])
         settle = TASKS["rt"].settle_steps
         assert np.flatnonzero(passed)[0] == len(passed) - settle and passed[-settle:].all()
-    # Reset seed 2 passes at step 34; an expert that took the drooping tip past the ring for a miss backed out and
+    # Reset seed 2 passes at step 51; an expert that took the drooping tip past the ring for a miss backed out and
     # lost the pass within the settle steps, so its episode did not count.
     arrays, summary = record_episode("rt", 2)
-    assert arrays is not None and summary["steps"] == 40
+    assert arrays is not None and summary["steps"] == 57
     assert main(["train", "--data", str(out), "--policy", "beso", "--preset", "tiny", "--steps", "2",
                  "--out", str(tmp_path / "run"), "--no-progress", "--data.val_fraction=0"]) == 0

@@ -1,12 +1,15 @@
-"""Rope Threading: the gymnasium contract, reproducible resets, the far-side success rule, bad actions."""
+"""Rope Threading: the gymnasium contract, reproducible resets, the far-side success rule, bad actions, the ring's
+aperture and the expert on it."""
 
 import math
 
+import mujoco
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
 import mpdiff.envs
+from mpdiff.envs.experts.rt import V_MAX, RTExpert
 from mpdiff.envs.kinematics import tool_tip
 from mpdiff.envs.rt import EYE_BASE, EYE_NOISE, RCM, WORKSPACE, RopeThreadingEnv, rope_passed
 
@@ -81,3 +84,54 @@ def test_a_diverging_simulation_truncates_with_a_flag() -> None:
     env.data.qvel[:] = 1e300  # blow the state up: the next step overflows
     obs, _, terminated, truncated, info = env.step(obs["gripper_tpsd_state"])
     assert truncated is True and info["diverged"] and not info["is_success"] and terminated is False
+
+
+def _free_aperture_mm(env: RopeThreadingEnv, rays: int = 1440) -> tuple[float, float]:
+    """Shortest and longest distance x 2 (mm) from the ring centre to the eyelet's geoms along rays in the ring's
+    plane, cast by MuJoCo (mj_ray) into the compiled model; the shortest is the free aperture."""
+    eye = env.model.body("eye").id
+    centre = env.data.site("ring_center").xpos.copy()
+    axes = env.data.xmat[eye].reshape(3, 3)  # the ring lies in the eye's local x-z plane
+    hits = []
+    for angle in np.linspace(0.0, 2 * np.pi, rays, endpoint=False):
+        direction = math.cos(angle) * axes[:, 0] + math.sin(angle) * axes[:, 2]
+        geom = np.array([-1], np.int32)
+        distance = mujoco.mj_ray(env.model, env.data, centre, direction, None, 1, -1, geom)
+        assert env.model.geom_bodyid[geom[0]] == eye, f"the ray at {np.degrees(angle):.2f} deg left the ring"
+        hits.append(distance * 1000.0)
+    return 2 * min(hits), 2 * max(hits)
+
+
+def test_the_default_ring_has_the_references_aperture_and_the_wide_one_7_7_mm() -> None:
+    # 1440 rays hit the middles of the 16 capsules' chords, where the ring is narrowest; between them the polygon
+    # bulges out by 4.85 mm x (1 / cos(11.25 deg) - 1) = 0.095 mm, so the widest ray is at most 0.2 mm longer
+    for env, aperture in ((RopeThreadingEnv(), 5.7), (RopeThreadingEnv(aperture_mm=7.7), 7.7),
+                          (mpdiff.envs.make("rt_wide").unwrapped, 7.7)):
+        env.reset(seed=3)  # a yawed, shifted eyelet
+        narrowest, widest = _free_aperture_mm(env)
+        assert narrowest == pytest.approx(aperture, abs=1e-6)  # ray-capsule intersection is exact in float64
+        assert widest < aperture + 0.2
+        env.close()
+
+
+def test_an_aperture_the_rope_cannot_pass_or_the_ring_cannot_hold_is_rejected() -> None:
+    for aperture in (2.0, 8.8, float("nan")):
+        with pytest.raises(ValueError, match="aperture_mm must be in"):
+            RopeThreadingEnv(aperture_mm=aperture)
+
+
+def test_the_expert_threads_the_references_ring_on_fixed_seeds() -> None:
+    env = RopeThreadingEnv()
+    assert env.aperture_mm == 5.7
+    for seed in range(3):  # the 50-episode rate is in benchmarks/experts.py
+        obs, _ = env.reset(seed=seed)
+        expert = RTExpert(env, np.random.default_rng(seed))
+        states = [obs["gripper_tpsd_state"]]
+        for _ in range(250):
+            obs, _, terminated, truncated, info = env.step(expert.act(obs))
+            states.append(obs["gripper_tpsd_state"])
+            if terminated or truncated:
+                break
+        assert info["is_success"] and not info["diverged"], f"seed {seed}: tip {info['tip_distance_mm']:.1f} mm"
+        assert np.all(np.abs(np.diff(states, axis=0)) / 0.1 <= V_MAX + 1e-9)  # the gamepad's deg/s and mm/s
+    env.close()

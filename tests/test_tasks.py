@@ -62,7 +62,7 @@ def test_the_env_the_metrics_and_the_dataset_read_one_dt(name: str, tmp_path) ->
 
 
 def test_an_unknown_task_is_named_with_the_known_ones() -> None:
-    with pytest.raises(ValueError, match="unknown task 'lc'; known: btm, rt, glt, ll, oa"):
+    with pytest.raises(ValueError, match="unknown task 'lc'; known: btm, rt, rt_wide, glt, ll, oa"):
         task_view("lc")
 
 

@@ -3,7 +3,8 @@
 ## Description
 One 4-DoF laparoscopic gripper (pan, tilt, spin, depth about a remote centre of motion above the board) holds a
 rope 30 mm from its free tip. The free end must be threaded through the ring of an eyelet on a post whose
-position (+/-20 mm) and yaw (+/-35 deg) change per episode.
+position (+/-20 mm) and yaw (+/-35 deg) change per episode. The ring is the reference's: its tube (2 mm radius)
+runs 4.85 mm from the ring centre, which leaves a free aperture of 5.7 mm for the 2 mm rope.
 
 Simplifications (reference §8.3 allows them): only the 30 mm between the grasp and the tip are simulated (a
 1-D elastic flex rod of 15 segments of 2 mm, so its 16 points are exactly the observed rope points), the grasp
@@ -28,8 +29,16 @@ x in [-20, 230], y in [-20, 180], z in [0, 100] mm is rejected whole (LapGym's s
 Terminated when the rope has passed the eyelet (`rope_passed`, reference §3.5); truncated when the simulation
 diverges (info["diverged"]); the 250-step limit comes from the registration.
 
+## Arguments
+render_mode: None or "rgb_array" (256 x 256, EGL or OSMesa, no shadows); interpolate: move the grasper linearly
+over the substeps (True) or jump at the first substep (False, LapGym's POSITION semantics); aperture_mm: the
+ring's free aperture in mm, in (2, 8.7], default the reference's 5.7: the tube's radius is 4.85 - aperture_mm / 2
+about the same centreline. `RopeThreadingWideEnv` (task rt_wide, mpdiff/RopeThreadingWide-v0) has a 7.7 mm ring,
+the first version's tube.
+
 ## Version History
-v0: first MuJoCo version.
+v0: first MuJoCo version. Issue 18: the ring has the reference's 5.7 mm aperture (it was stated as 7.7 mm, with
+a 1 mm tube, and the post's end narrowed it to 7.3 mm at the bottom); the wide ring is the option rt_wide.
 """
 
 from __future__ import annotations
@@ -53,7 +62,9 @@ WORKSPACE = np.array([[-20.0, -20.0, 0.0], [230.0, 180.0, 100.0]])
 EYE_BASE = np.array([60.0, 10.0, 0.0, 90.0])  # x, y, z (mm), yaw (deg)
 EYE_NOISE = np.array([20.0, 20.0, 0.0, 35.0])
 RING_OFFSET = np.array([1.55, 0.0, 18.7])  # ring centre relative to the base, eye frame, mm
-RING_RADIUS_MM, RING_TUBE_MM, PASS_RADIUS_MM = 3.85, 1.0, 4.0  # free aperture 7.7 mm (reference 5.7); rope 2 mm
+# The reference's ring: 2 mm spheres whose centres lie 4.85 mm from the ring centre, a 5.7 mm free aperture
+RING_CENTRELINE_MM, APERTURE_MM, WIDE_APERTURE_MM = 4.85, 5.7, 7.7
+MIN_TUBE_MM, POST_RADIUS_MM, ROPE_RADIUS_MM, PASS_RADIUS_MM = 0.5, 1.2, 1.0, 4.0
 ROPE_POINTS, ROPE_SPACING_MM = 16, 2.0
 MIN_POINTS_THROUGH = 4  # (smallest index + 1) / 100 >= 0.05 with the reference's 100 points: 0 .. 3 through
 POINT_BOUNDS = np.array([[30.06, -29.05, 3.84], [113.36, 49.27, 55.05]])  # reference §3.3, mm
@@ -76,8 +87,9 @@ XML = f"""
             conaffinity="0"/>
     </body>
     <body name="eye" pos="0.06 0.01 0">
-      <geom type="capsule" fromto="0 0 0 0.00155 0 {(RING_OFFSET[2] - RING_RADIUS_MM - RING_TUBE_MM) / 1000}"
-            size="0.0012" rgba="0.9 0.8 0.2 1" priority="1" solref="0.004 1" solimp="0.95 0.99 0.001"/>
+      <!-- the post's round end reaches the ring tube's axis, so it never narrows the aperture -->
+      <geom type="capsule" fromto="0 0 0 0.00155 0 {(RING_OFFSET[2] - RING_CENTRELINE_MM - POST_RADIUS_MM) / 1000}"
+            size="{POST_RADIUS_MM / 1000}" rgba="0.9 0.8 0.2 1" priority="1" solref="0.004 1" solimp="0.95 0.99 0.001"/>
       {{ring}}
       <site name="ring_center" pos="{RING_OFFSET[0] / 1000} 0 {RING_OFFSET[2] / 1000}" size="0.0005"/>
     </body>
@@ -93,23 +105,29 @@ XML = f"""
 """
 
 
-def _ring_xml(segments: int = 16) -> str:
-    """Capsules around the ring in the eye's local x-z plane (its normal is the local y axis)."""
-    r = (RING_RADIUS_MM + RING_TUBE_MM) / 1000.0
+def _ring_xml(aperture_mm: float, segments: int = 16) -> str:
+    """Capsules around the ring in the eye's local x-z plane (its normal is the local y axis).
+
+    The capsules' axes are the chords of a polygon whose sides touch the 4.85 mm centreline circle, and their radius
+    is 4.85 mm - aperture_mm / 2, so the largest free circle about the centre is aperture_mm (mm) wide."""
+    tube = (RING_CENTRELINE_MM - aperture_mm / 2) / 1000.0
+    r = RING_CENTRELINE_MM / 1000.0 / math.cos(math.pi / segments)  # chord ends, so the chords' middles lie on it
     cx, cz = RING_OFFSET[0] / 1000.0, RING_OFFSET[2] / 1000.0
     parts = []
     for i in range(segments):
         a0, a1 = 2 * math.pi * i / segments, 2 * math.pi * (i + 1) / segments
         p0 = (cx + r * math.cos(a0), cz + r * math.sin(a0))
         p1 = (cx + r * math.cos(a1), cz + r * math.sin(a1))
-        parts.append(f'<geom type="capsule" fromto="{p0[0]} 0 {p0[1]} {p1[0]} 0 {p1[1]}" size="{RING_TUBE_MM / 1000}"'
+        parts.append(f'<geom type="capsule" fromto="{p0[0]} 0 {p0[1]} {p1[0]} 0 {p1[1]}" size="{tube}"'
                      ' rgba="0.9 0.8 0.2 1" priority="1" solref="0.004 1" solimp="0.95 0.99 0.001"/>')
     return "\n      ".join(parts)
 
 
-def build_model() -> mujoco.MjModel:
-    """The scene with the rope's grasp-side end (vertices 0 and 1) re-bound to the grasper (mujoco-notes §3)."""
-    spec = mujoco.MjSpec.from_string(XML.replace("{ring}", _ring_xml()))
+def build_model(aperture_mm: float = APERTURE_MM) -> mujoco.MjModel:
+    """The scene with the rope's grasp-side end (vertices 0 and 1) re-bound to the grasper (mujoco-notes §3).
+
+    aperture_mm: the eyelet ring's free aperture (diameter of the largest free circle about its centre), mm."""
+    spec = mujoco.MjSpec.from_string(XML.replace("{ring}", _ring_xml(aperture_mm)))
     quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, tool_pose(RCM, START_PTSD)[:3, :3].ravel())
     body = spec.body("grasper")
@@ -144,14 +162,18 @@ def rope_passed(points_mm: np.ndarray, centre_mm: np.ndarray, normal: np.ndarray
 
 
 class RopeThreadingEnv(gym.Env):
-    """See the module docstring."""
+    """See the module docstring. Raises ValueError for an aperture_mm outside (2, 8.7]."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, render_mode: str | None = None, interpolate: bool = True) -> None:
+    def __init__(self, render_mode: str | None = None, interpolate: bool = True,
+                 aperture_mm: float = APERTURE_MM) -> None:
         check_render_mode(render_mode)
-        self.render_mode, self.interpolate = render_mode, interpolate
-        self.model = build_model()
+        if not 2 * ROPE_RADIUS_MM < aperture_mm <= 2 * (RING_CENTRELINE_MM - MIN_TUBE_MM):
+            raise ValueError(f"aperture_mm must be in ({2 * ROPE_RADIUS_MM}, "
+                             f"{2 * (RING_CENTRELINE_MM - MIN_TUBE_MM)}], got {aperture_mm}")
+        self.render_mode, self.interpolate, self.aperture_mm = render_mode, interpolate, float(aperture_mm)
+        self.model = build_model(self.aperture_mm)
         self.data = mujoco.MjData(self.model)
         self.substeps = round(CONTROL_DT / TIMESTEP)
         self._mocap = self.model.body("grasper").mocapid[0]
@@ -250,3 +272,10 @@ class RopeThreadingEnv(gym.Env):
 
     def close(self) -> None:
         self._offscreen.close()
+
+
+class RopeThreadingWideEnv(RopeThreadingEnv):
+    """The env with a wide ring, a 7.7 mm free aperture (1 mm tube, as the first version; task rt_wide)."""
+
+    def __init__(self, render_mode: str | None = None, interpolate: bool = True) -> None:
+        super().__init__(render_mode, interpolate, aperture_mm=WIDE_APERTURE_MM)

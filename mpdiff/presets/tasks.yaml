@@ -24,7 +24,7 @@ oa:
       dp_c: {t_act: 6}
   train:
     cpu: {steps: 20000, eval_every: 1000, eval_episodes: 48}
-# btm, rt: every cpu policy re-plans after 6 of its 12 steps: the BTM markers must end within 3 mm of their
+# btm, rt, rt_wide: every cpu policy re-plans after 6 of its 12 steps: the BTM markers must end within 3 mm of their
 #     targets, and re-planning corrects the last approach (docs/experiments/learning.md).
 btm:
   policy_by_profile:
@@ -34,6 +34,13 @@ btm:
       dp_t: {t_act: 6}
       dp_c: {t_act: 6}
 rt:
+  policy_by_profile:
+    cpu:
+      mpd: {t_act: 6}
+      beso: {t_act: 6}
+      dp_t: {t_act: 6}
+      dp_c: {t_act: 6}
+rt_wide:
   policy_by_profile:
     cpu:
       mpd: {t_act: 6}
