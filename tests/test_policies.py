@@ -230,6 +230,31 @@ def test_mpd_edm_preconditioning_skips_through_the_prodmp_fit_of_the_noisy_chunk
         mpdiff.make_policy("mpd", obs_dim=2, action_dim=2, preset="tiny", overrides={"precond": "karras"})
 
 
+def test_adaln_gates_start_closed_and_the_batched_conditions_carry_the_modulation() -> None:
+    # net.adaln (DiT's adaLN-Zero): each block's self-attention and MLP branches are scaled by gates regressed from
+    # the condition, zero at init, so only cross-attention acts until the modulation has learnt something.
+    torch.manual_seed(0)
+    policy = mpdiff.make_policy("mpd", obs_dim=3, action_dim=2, preset="tiny", overrides={"net": {"adaln": True}})
+    net = policy.net.eval()
+    x, c_noise, obs = torch.randn(5, 12, 2), torch.rand(5), torch.randn(5, 3, 3)
+    before = net(x, c_noise, obs)
+    with torch.no_grad():
+        for block in net.blocks:
+            block.self_attn.qkv.weight.normal_()
+            block.mlp[0].weight.normal_()
+    torch.testing.assert_close(net(x, c_noise, obs), before)  # closed gates: those branches do not matter
+    with torch.no_grad():
+        for layer in net.modulation:
+            layer.weight.normal_(std=0.1)
+    opened = net(x, c_noise, obs)
+    assert (opened - before).abs().max() > 1e-3
+    levels = torch.tensor([0.576, -0.087, -0.749])
+    for i, cond in enumerate(batched_conditions(net, levels, obs)):
+        assert cond[0][-1].shape == (5, 6 * net.ln_f.normalized_shape[0])  # the modulation rides with the memory
+        torch.testing.assert_close(net(x, None, None, cond=cond), net(x, levels[i].expand(5), obs),
+                                   rtol=1e-5, atol=1e-6)
+
+
 @pytest.mark.parametrize("name", ["mpd", "beso", "dp_t"])
 def test_conditions_computed_for_all_levels_at_once_give_the_same_network_output(name: str) -> None:
     # In eval mode the batched conditions also take the absorbed inference form of the cross-attention.

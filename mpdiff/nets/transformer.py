@@ -35,6 +35,7 @@ class TransformerConfig:
     n_cond_layers: int = 0  # 0: a token-wise MLP encodes the condition; > 0: that many encoder layers
     sigma_factor: int = 4  # hidden width of the sigma-embedding MLP = sigma_factor * E
     causal: bool = True  # causal self-attention over the action tokens (the authors', Diffusion Policy's)
+    adaln: bool = False  # also modulate each block by the whole condition (DiT's adaLN-Zero), beside cross-attention
 
     def __post_init__(self) -> None:
         for name in ("n_layers", "n_heads", "d_model", "ff_factor", "sigma_factor"):
@@ -131,16 +132,23 @@ class DecoderBlock(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(E, cfg.ff_factor * E), nn.GELU(), nn.Dropout(p),
                                  nn.Linear(cfg.ff_factor * E, E))
         self.drop = nn.Dropout(p)
+        self.adaln = cfg.adaln
 
     def forward(self, x: Tensor, kv: tuple[Tensor, ...], memory_mask: Tensor | None,
                 last_only: bool = False) -> Tensor:
-        """x (B, T, E), kv the memory's keys and values (cross_attn.memory_kv) -> (B, T, E), or (B, 1, E) for
-        the last token alone."""
+        """x (B, T, E), kv the memory's keys and values (cross_attn.memory_kv), with adaln followed by the block's
+        modulation (B, 6 E) -> (B, T, E), or (B, 1, E) for the last token alone."""
         residual = x[:, -1:] if last_only else x
-        x = residual + self.drop(self.self_attn(self.ln_self(x), last_only))
         mask = memory_mask[-1:] if last_only and memory_mask is not None else memory_mask
-        x = x + self.drop(self.cross_attn(self.ln_cross(x), kv, mask))
-        return x + self.drop(self.mlp(self.ln_mlp(x)))
+        if not self.adaln:
+            x = residual + self.drop(self.self_attn(self.ln_self(x), last_only))
+            x = x + self.drop(self.cross_attn(self.ln_cross(x), kv, mask))
+            return x + self.drop(self.mlp(self.ln_mlp(x)))
+        *kv, mod = kv  # shift, scale and gate of the self-attention and of the MLP branch (adaLN-Zero)
+        shift_a, scale_a, gate_a, shift_m, scale_m, gate_m = mod[:, None].chunk(6, dim=-1)
+        x = residual + gate_a * self.drop(self.self_attn(self.ln_self(x) * (1 + scale_a) + shift_a, last_only))
+        x = x + self.drop(self.cross_attn(self.ln_cross(x), tuple(kv), mask))
+        return x + gate_m * self.drop(self.mlp(self.ln_mlp(x) * (1 + scale_m) + shift_m))
 
 
 class CausalTransformer(nn.Module):
@@ -188,6 +196,9 @@ class CausalTransformer(nn.Module):
                                                norm_first=True)
             self.cond_encoder = nn.TransformerEncoder(layer, cfg.n_cond_layers, enable_nested_tensor=False)
         self.blocks = nn.ModuleList(DecoderBlock(cfg) for _ in range(cfg.n_layers))
+        if cfg.adaln:  # the whole memory -> one vector -> each block's modulation, zero at init (DiT)
+            self.cond_vector = nn.Sequential(nn.Flatten(), nn.Linear((1 + t_obs) * E, E), nn.SiLU())
+            self.modulation = nn.ModuleList(nn.Linear(E, 6 * E) for _ in range(cfg.n_layers))
         self.ln_f = nn.LayerNorm(E)
         if memory_mask:
             i, j = torch.arange(horizon)[:, None], torch.arange(1 + t_obs)[None, :]
@@ -197,6 +208,9 @@ class CausalTransformer(nn.Module):
         self.apply(_init_weights)
         nn.init.normal_(self.cond_pos, std=0.02)
         nn.init.normal_(self.action_pos, std=0.02)
+        for layer in getattr(self, "modulation", ()):
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
         self.head = nn.Linear(E * (horizon if readout == "flat" else 1), output_dim, bias=readout == "all")
         if readout == "all":
             _init_weights(self.head)
@@ -210,7 +224,10 @@ class CausalTransformer(nn.Module):
         memory = self.cond_encoder(self.drop(cond))
         kvs = [block.cross_attn.memory_kv(memory) for block in self.blocks]
         if absorbed:
-            return [block.cross_attn.absorb(kv) for block, kv in zip(self.blocks, kvs, strict=True)]
+            kvs = [block.cross_attn.absorb(kv) for block, kv in zip(self.blocks, kvs, strict=True)]
+        if hasattr(self, "modulation"):
+            vector = self.cond_vector(memory)  # (B, E)
+            kvs = [(*kv, layer(vector)) for kv, layer in zip(kvs, self.modulation, strict=True)]
         return kvs
 
     def forward(self, x: Tensor, c_noise: Tensor, obs: Tensor, *, cond: Cond | None = None) -> Tensor:
