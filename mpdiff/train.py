@@ -38,6 +38,7 @@ from mpdiff.policies.registry import POLICIES, PRESETS, build_policy, policy_con
 from mpdiff.runtime import machine_info
 
 log = logging.getLogger(__name__)
+PLOT_EVERY_S = 30.0  # loss.png is redrawn at most this often while training runs
 
 
 @dataclass(frozen=True)
@@ -342,6 +343,7 @@ class Trainer:
         self.step, self.best = 0, {"score": -math.inf, "step": None}
         self.by_eval = eval_hook is not None and tc.eval_every > 0  # closed-loop success chooses `best`
         self.window_loss, self.window_count, self.last_log, self.last_mean = 0.0, 0, time.perf_counter(), math.nan
+        self.last_plot = -math.inf
 
     def start(self) -> None:
         """A new run: write config.json, normalizer.json and the info record."""
@@ -431,8 +433,10 @@ class Trainer:
             self.checkpoint("best")
         if (tc.checkpoint_every and step % tc.checkpoint_every == 0) or step == tc.steps:
             self.checkpoint("last")
-            if self.ddp.main:
+            # A plot costs about 0.7 s: at most one per PLOT_EVERY_S, and always the final one.
+            if self.ddp.main and (step == tc.steps or time.perf_counter() - self.last_plot >= PLOT_EVERY_S):
                 plot_losses(self.metrics.records, self.run_dir / "loss.png")
+                self.last_plot = time.perf_counter()
         return logged
 
     def checkpoint(self, name: str) -> None:

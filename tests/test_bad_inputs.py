@@ -23,7 +23,7 @@ from mpdiff.cli import main
 
 DEMO = "trajectroy_01"  # the demonstration that gets broken
 
-pytestmark = needs_oa
+pytestmark = [needs_oa, pytest.mark.xdist_group("bad-inputs")]  # one worker: its module fixtures train once
 
 
 def _copy_demos(root: Path, n: int = 3) -> Path:
@@ -189,7 +189,7 @@ def test_info_on_broken_data_exits_2_naming_the_file(tmp_path: Path, capsys, bui
 
 def test_info_on_a_run_directory_says_what_it_is(runs: dict[str, Path], capsys) -> None:
     line = _one_error_line(capsys, ["info", str(runs["mpd"])], str(runs["mpd"]), "a training run", "mpdiff eval")
-    assert len(line) < 300
+    assert len(line.replace(str(runs["mpd"]), "RUN")) < 200  # short, whatever the length of the path
 
 
 def test_missing_data_folder(tmp_path: Path, capsys) -> None:

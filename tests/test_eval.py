@@ -44,6 +44,10 @@ class ReplayAgent:
         return np.stack([chunk] * len(histories))
 
 
+# The tests that read `run` stay on one pytest-xdist worker, so that it trains once.
+shares_run = pytest.mark.xdist_group("eval-run")
+
+
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A tiny MPD run trained briefly on 4 scripted BTM demonstrations."""
@@ -123,6 +127,7 @@ def test_linear_stream_and_its_metrics() -> None:
     assert episode_metrics(ep, view)["path_length"] == pytest.approx(15.0)
 
 
+@shares_run
 def test_same_seed_same_result_and_high_rate_metrics(run: Path, tmp_path: Path) -> None:
     cfg = RolloutConfig(task="btm", episodes=2, workers=2, seed=5, control_hz=50)
     a = evaluate(run, cfg, tmp_path / "a.json", checkpoint="last", progress=False, latency_calls=5,
@@ -143,6 +148,7 @@ def test_same_seed_same_result_and_high_rate_metrics(run: Path, tmp_path: Path) 
     assert set(np.load(tmp_path / "a.paths.npz").files) >= {"ep_0000", "ep_0001", "demo_0000"}
 
 
+@shares_run
 def test_a_killed_worker_fails_only_its_episode(run: Path, tmp_path: Path) -> None:
     killed = []
 
@@ -162,6 +168,7 @@ def test_a_killed_worker_fails_only_its_episode(run: Path, tmp_path: Path) -> No
     assert all(e["steps"] == SHORT for i, e in enumerate(lines) if i != 1)  # the restarted worker ran on
 
 
+@shares_run
 def test_a_hanging_worker_times_out_and_is_replaced(run: Path, tmp_path: Path) -> None:
     start = time.perf_counter()
     result = evaluate(run, RolloutConfig(task="btm", episodes=3, workers=2, timeout_s=4), tmp_path / "h.json",
@@ -171,6 +178,7 @@ def test_a_hanging_worker_times_out_and_is_replaced(run: Path, tmp_path: Path) -
     assert "timed out" in result["failed_episodes"][0]["reason"]
 
 
+@shares_run
 def test_eval_cli_videos_and_report_in_a_browser(run: Path, tmp_path: Path) -> None:
     out = tmp_path / "r" / "btm.json"
     shutil.copytree(run, tmp_path / "run")
@@ -218,6 +226,7 @@ def test_quickstart_smoke(tmp_path: Path) -> None:
     assert (tmp_path / "run-btm-mpd" / "report" / "index.html").exists()
 
 
+@shares_run
 def test_bad_eval_inputs_exit_2_with_one_line(run: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     from paths import OA
 
@@ -273,6 +282,7 @@ def test_an_older_runs_relative_data_path_is_found_from_another_folder(tmp_path:
     assert missing == Path("gone/data") and str(run / "gone/data") in tried and len(tried) > 3
 
 
+@shares_run
 def test_eval_does_not_replace_an_earlier_result_without_force(run: Path, tmp_path: Path, capsys) -> None:
     out = tmp_path / "r.json"
     argv = ["eval", str(run), "--task", "btm", "--episodes", "1", "--workers", "1", "--no-progress", "--out", str(out)]

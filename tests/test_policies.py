@@ -1,5 +1,7 @@
 """Policies: shapes, argument checks, determinism, and that each one learns a bimodal task and samples both modes."""
 
+import functools
+
 import numpy as np
 import pytest
 import torch
@@ -15,10 +17,12 @@ POLICIES = ["mpd", "beso", "dp_t", "dp_c"]
 VARIANTS = {name: (name, {}) for name in POLICIES}
 VARIANTS["mpd_mlp"] = ("mpd", {"backbone": "mlp", "condition_on_init": True})
 VARIANTS["mpd_unet"] = ("mpd", {"backbone": "unet", "condition_on_init": True})
+
+
 def train(policy: mpdiff.policies.base.Policy, steps: int, seed: int = 0) -> list[float]:
     c = policy.config
     g = torch.Generator().manual_seed(seed)
-    opt = torch.optim.AdamW(policy.param_groups(), lr=c.optim.lr, betas=c.optim.betas)
+    opt = torch.optim.AdamW(policy.param_groups(), lr=c.optim.lr, betas=c.optim.betas, fused=True)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     losses = []
     for _ in range(steps):
@@ -32,21 +36,32 @@ def train(policy: mpdiff.policies.base.Policy, steps: int, seed: int = 0) -> lis
     return losses
 
 
-@pytest.fixture(scope="module")
-def trained() -> dict:
+# Training steps per variant: the fewest that pass every check below on training seeds 0, 1 and 2 with a margin
+# (this file's `train`, seeds 0-2 in place of 0, 2026-12-17): MPD's 3 Euler steps leave 27-31 % of samples
+# between the modes after 700 steps, hence 1000; DP-C's median error is 0.21-0.24 after 250 steps and 0.06-0.12
+# after 400; after their steps here BESO's is 0.05, DP-T's 0.02, MPD's U-Net 0.06-0.07.
+STEPS = {"mpd": 1000, "mpd_mlp": 1000, "beso": 600, "dp_t": 500, "dp_c": 400, "mpd_unet": 250}
+
+
+@functools.cache
+def trained(name: str) -> tuple[mpdiff.policies.base.Policy, list[float]]:
+    """Variant `name` trained on the toy task (once per process) and its training losses."""
+    policy_name, overrides = VARIANTS[name]
     torch.manual_seed(0)
-    out = {}
-    for name, (policy_name, overrides) in VARIANTS.items():
-        policy = mpdiff.make_policy(policy_name, obs_dim=2, action_dim=2, preset="tiny",
-                                    overrides={"t_obs": 2, **overrides})
-        # The U-Nets learn this task faster per step (and each step costs more on a CPU).
-        out[name] = (policy, train(policy, steps=400 if name in ("dp_c", "mpd_unet") else 1000))
-    return out
+    policy = mpdiff.make_policy(policy_name, obs_dim=2, action_dim=2, preset="tiny",
+                                overrides={"t_obs": 2, **overrides})
+    return policy, train(policy, steps=STEPS[name])
 
 
-@pytest.mark.parametrize("name", VARIANTS)
-def test_learns_both_modes(trained: dict, name: str) -> None:
-    policy, losses = trained[name]
+def each(names) -> list:
+    """`names` as parameters whose tests pytest-xdist keeps on one worker (the README's `-n auto`), so that each
+    variant trains once."""
+    return [pytest.param(name, marks=pytest.mark.xdist_group(f"toy-{name}")) for name in names]
+
+
+@pytest.mark.parametrize("name", each(VARIANTS))
+def test_learns_both_modes(name: str) -> None:
+    policy, losses = trained(name)
     c = policy.config
     assert sum(losses[-50:]) / 50 < 0.7 * sum(losses[:5]) / 5, "training loss did not fall"
     n = 128
@@ -60,9 +75,7 @@ def test_learns_both_modes(trained: dict, name: str) -> None:
     right_share = nearest.float().mean().item()
     assert 0.2 < right_share < 0.8, f"{name}: {right_share:.0%} of samples go right; both modes must appear"
     # Close to a mode path: the mean of the two modes (what a collapsed policy gives) is 0.42 RMSE away, the
-    # sampler's unit noise at sigma_min 0.05 or a skipped last step would be further still. Measured after 600
-    # steps (tiny, seeds 0 and 1): median 0.08 (mpd), 0.17 (beso), 0.12-0.13 (dp_t), 0.03 (dp_c). MPD's 3 Euler
-    # steps leave 28 % of samples between the modes after 600 steps and 14 % after 1200, hence 1000 steps.
+    # sampler's unit noise at sigma_min 0.05 or a skipped last step would be further still (measured: STEPS).
     assert rmse.min(dim=1).values.median() < 0.2, f"{name}: samples are far from both modes"
     # Bidirectional attention (BESO, DP-T) and BESO's EDM target and noise levels (issue 15), measured with
     # benchmarks/toy_bimodal.py at 1000 steps (seeds 0, 1): DP-T 0.006 against 0.104 with causal attention, BESO
@@ -75,9 +88,9 @@ def test_learns_both_modes(trained: dict, name: str) -> None:
     assert through < 0.3, f"{name}: {through:.0%} of samples run into the obstacle instead of passing it"
 
 
-@pytest.mark.parametrize("name", VARIANTS)
-def test_predict_is_fixed_by_generator_and_dense_output_matches(trained: dict, name: str) -> None:
-    policy, _ = trained[name]
+@pytest.mark.parametrize("name", each(VARIANTS))
+def test_predict_is_fixed_by_generator_and_dense_output_matches(name: str) -> None:
+    policy, _ = trained(name)
     c = policy.config
     batch = bimodal_batch(4, c.t_obs, c.t_pred, c.dt, torch.Generator().manual_seed(3))
     args = batch["obs"], batch["init_pos"], batch["init_vel"]
@@ -92,16 +105,20 @@ def test_predict_is_fixed_by_generator_and_dense_output_matches(trained: dict, n
     torch.testing.assert_close(dense[:, 9::10], a, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("name", ["mpd", "mpd_mlp", "mpd_unet"])
-def test_mpd_chunks_start_at_the_initial_state(trained: dict, name: str) -> None:
-    policy, _ = trained[name]
+@pytest.mark.parametrize("name", each(["mpd", "mpd_mlp", "mpd_unet"]))
+def test_mpd_chunks_start_at_the_initial_state(name: str) -> None:
+    policy, _ = trained(name)
     c = policy.config
     batch = bimodal_batch(8, c.t_obs, c.t_pred, c.dt, torch.Generator().manual_seed(4))
-    init_pos = batch["init_pos"] + torch.randn(8, 2) * 0.3
-    init_vel = torch.randn(8, 2)
-    dense = policy.predict(batch["obs"], init_pos, init_vel, dt_out=0.001)
-    # 1 ms after the start the ProDMP has moved by about init_vel * 1 ms.
-    torch.testing.assert_close(dense[:, 0], init_pos + init_vel * 1e-3, rtol=0, atol=2e-5)
+    g = torch.Generator().manual_seed(7)
+    init_pos = batch["init_pos"] + torch.randn(8, 2, generator=g) * 0.3
+    init_vel = torch.randn(8, 2, generator=g)
+    h = 1e-3
+    p1, p2, p3 = policy.predict(batch["obs"], init_pos, init_vel, dt_out=h)[:, :3].double().unbind(1)
+    # The quadratic through the samples at 1, 2 and 3 ms, at t = 0: the chunk starts at the given position with
+    # the given velocity, whatever its acceleration (float32 rounding: about 1e-4 in the velocity).
+    torch.testing.assert_close(3 * p1 - 3 * p2 + p3, init_pos.double(), rtol=0, atol=1e-5)
+    torch.testing.assert_close((-5 * p1 + 8 * p2 - 3 * p3) / (2 * h), init_vel.double(), rtol=0, atol=5e-3)
 
 
 def test_interpolate_linear_against_hand_values() -> None:

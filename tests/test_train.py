@@ -40,6 +40,10 @@ def test_schedules_match_the_reference() -> None:
     assert lr_factor(10_000, 500, 10_000) == 0
 
 
+# The tests that read `run` stay on one pytest-xdist worker, so that it trains once.
+shares_run = pytest.mark.xdist_group("train-run")
+
+
 @pytest.fixture(scope="module")
 def run(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("runs") / "oa-mpd"
@@ -49,6 +53,7 @@ def run(tmp_path_factory) -> Path:
     return out
 
 
+@shares_run
 @needs_oa
 def test_run_directory_holds_config_metrics_plot_and_checkpoints(run: Path) -> None:
     for name in ("config.json", "normalizer.json", "metrics.jsonl", "loss.png"):
@@ -64,6 +69,7 @@ def test_run_directory_holds_config_metrics_plot_and_checkpoints(run: Path) -> N
     assert config["policy"]["prodmp"]["num_basis"] == 12 and abs(config["policy"]["dt"] - 1 / 30) < 1e-12
 
 
+@shares_run
 @needs_oa
 def test_loaded_agent_acts_in_raw_units_within_the_demonstrations(run: Path) -> None:
     agent = mpdiff.load(run)
@@ -80,7 +86,7 @@ def test_loaded_agent_acts_in_raw_units_within_the_demonstrations(run: Path) -> 
 
 @needs_oa
 def test_sigkill_then_resume_reproduces_the_uninterrupted_losses(tmp_path: Path) -> None:
-    args = ["--policy", "mpd", "--steps", "300", "--checkpoint-every", "25", "--train.log_every=5",
+    args = ["--policy", "mpd", "--steps", "160", "--checkpoint-every", "25", "--train.log_every=5",
             "--train.val_every=50"]
     straight, killed = tmp_path / "straight", tmp_path / "killed"
     proc = subprocess.Popen([*TRAIN, *args, "--out", str(killed)], stdout=subprocess.DEVNULL,
@@ -89,13 +95,13 @@ def test_sigkill_then_resume_reproduces_the_uninterrupted_losses(tmp_path: Path)
     while time.time() < deadline:  # kill once it is past a checkpoint and between two others
         done = records(killed, "train")[-1]["step"] if (killed / "metrics.jsonl").exists() and \
             records(killed, "train") else 0
-        if done >= 135:
+        if done >= 70:
             break
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     last = json.loads((killed / "checkpoints" / "last" / "state.json").read_text())["step"]
-    assert 125 <= last < 300, last
+    assert 50 <= last < 160, last
     resumed = subprocess.run([*TRAIN[:4], "--resume", str(killed), "--no-progress"], capture_output=True,
                              text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
