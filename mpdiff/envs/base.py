@@ -1,4 +1,4 @@
-"""Helpers shared by the MuJoCo tasks (composed into the envs, not inherited)."""
+"""What the MuJoCo tasks share: a base env with the high-rate path, rendering and closing, and helpers."""
 
 from __future__ import annotations
 
@@ -59,6 +59,28 @@ def advance(model: mujoco.MjModel, data: mujoco.MjData, substeps: int, interpola
         set_targets(k / substeps if interpolate else 1.0)
         mujoco.mj_step(model, data)
     return has_diverged(data, unstable_before)
+
+
+class TaskEnv(gymnasium.Env):
+    """The part every MuJoCo task env has in common. A subclass sets `self.data` (its MjData), `self._offscreen`
+    (an Offscreen of its model), `self.render_mode` and `self._path = None` in its constructor, and reads
+    `self._path` (then clears it) in `step`."""
+
+    data: mujoco.MjData
+    _offscreen: Offscreen
+    _path: np.ndarray | None
+
+    def set_path(self, setpoints: np.ndarray) -> None:
+        """Make the next `step` follow a high-rate stream: setpoints (M, action_dim) raw actions equally spaced
+        over the control period, the last one due at its end (it should equal the step's action, which wins)."""
+        self._path = check_path(setpoints, self.action_space)
+
+    def render(self) -> np.ndarray | None:
+        """A (256, 256, 3) uint8 frame of the task camera in "rgb_array" mode, else None."""
+        return self._offscreen.render(self.data) if self.render_mode == "rgb_array" else None
+
+    def close(self) -> None:
+        self._offscreen.close()
 
 
 def check_path(setpoints: np.ndarray, space: gymnasium.spaces.Box) -> np.ndarray:

@@ -59,7 +59,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from mpdiff.envs.base import Offscreen, advance, check_path, check_render_mode, point_on_path
+from mpdiff.envs.base import Offscreen, TaskEnv, advance, check_render_mode, point_on_path
 from mpdiff.envs.kinematics import apply_limits, tool_pose, tool_tip
 from mpdiff.tasks import TASKS
 
@@ -154,7 +154,7 @@ def markers_at_targets(markers_mm: np.ndarray, targets_mm: np.ndarray) -> np.nda
     return np.linalg.norm(markers_mm - targets_mm, axis=-1) <= TARGET_RADIUS_MM
 
 
-class BimanualTissueManipulationEnv(gym.Env):
+class BimanualTissueManipulationEnv(TaskEnv):
     """See the module docstring."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -292,14 +292,3 @@ class BimanualTissueManipulationEnv(gym.Env):
         info = {"is_success": success, "diverged": diverged, "reward_terms": terms, "distances_mm": distances,
                 "limit_flags": flags, "tissue_velocities": self.node_velocities()}  # (N, 3) mm/s, for the metrics
         return self._obs(), float(sum(terms.values())), success, diverged, info
-
-    def set_path(self, setpoints: np.ndarray) -> None:
-        """Make the next `step` follow a high-rate stream: setpoints (M, 4) raw actions equally spaced over the
-        control period, the last one due at its end (it should equal the step's action, which wins)."""
-        self._path = check_path(setpoints, self.action_space)
-
-    def render(self) -> np.ndarray | None:
-        return self._offscreen.render(self.data) if self.render_mode == "rgb_array" else None
-
-    def close(self) -> None:
-        self._offscreen.close()

@@ -84,7 +84,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from mpdiff.envs.base import Offscreen, advance, check_path, check_render_mode, point_on_path
+from mpdiff.envs.base import Offscreen, TaskEnv, advance, check_render_mode, point_on_path
 from mpdiff.envs.glt_scene import (
     CAMERA_MM,
     HOOK_MM,
@@ -140,7 +140,7 @@ def phase_of(grasped: bool, visible: bool, overlap: float, hook_distance_mm: flo
     return DONE if hook_distance_mm <= GOAL_TOLERANCE_MM else TOUCH
 
 
-class GraspLiftTouchEnv(gym.Env):
+class GraspLiftTouchEnv(TaskEnv):
     """See the module docstring."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -370,14 +370,3 @@ class GraspLiftTouchEnv(gym.Env):
             terms["delta_distance_cauter_target_touch"] = -5.0 * delta
         self._distance, self._jaw_distance, self._overlap = distance, jaw_distance, overlap
         return terms
-
-    def set_path(self, setpoints: np.ndarray) -> None:
-        """Make the next `step` follow a high-rate stream: setpoints (M, 9) raw actions equally spaced over the
-        control period, the last one due at its end (it should equal the step's action, which wins)."""
-        self._path = check_path(setpoints, self.action_space)
-
-    def render(self) -> np.ndarray | None:
-        return self._offscreen.render(self.data) if self.render_mode == "rgb_array" else None
-
-    def close(self) -> None:
-        self._offscreen.close()

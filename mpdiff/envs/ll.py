@@ -75,7 +75,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from mpdiff.envs.base import Offscreen, advance, check_path, check_render_mode, point_on_path
+from mpdiff.envs.base import Offscreen, TaskEnv, advance, check_render_mode, point_on_path
 from mpdiff.envs.kinematics import apply_limits, tool_pose
 from mpdiff.envs.ll_scene import (
     BAND_Z_MM,
@@ -140,7 +140,7 @@ def _normalised(points_mm: np.ndarray, bounds: np.ndarray) -> np.ndarray:
     return (2 * (points_mm - bounds[0]) / (bounds[1] - bounds[0]) - 1).ravel()
 
 
-class LigatingLoopEnv(gym.Env):
+class LigatingLoopEnv(TaskEnv):
     """See the module docstring."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -342,17 +342,9 @@ class LigatingLoopEnv(gym.Env):
             obs = {k: np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0) for k, v in obs.items()}
         return obs, float(sum(terms.values())), success, diverged, info
 
-    def set_path(self, setpoints: np.ndarray) -> None:
-        """Make the next `step` follow a high-rate stream: setpoints (M, 5) raw actions equally spaced over the
-        control period, the last one due at its end (it should equal the step's action, which wins)."""
-        self._path = check_path(setpoints, self.action_space)
-
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
         shift = (self.band_points().mean(axis=0) - self._band_rest) / 1000.0  # the painted band follows the tube
         self.data.geom_xpos[self._band_tiles] = self.model.geom_pos[self._band_tiles] + shift
-        return self._offscreen.render(self.data)
-
-    def close(self) -> None:
-        self._offscreen.close()
+        return super().render()

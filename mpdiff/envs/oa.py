@@ -84,7 +84,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from mpdiff.envs.base import Offscreen, advance, check_path, check_render_mode, point_on_path
+from mpdiff.envs.base import Offscreen, TaskEnv, advance, check_render_mode, point_on_path
 from mpdiff.tasks import TASKS
 
 WORKSPACE_LOW = np.array([0.293, -0.3])  # m, the reference's workspace_limits (x, y); actions are clipped to it
@@ -239,7 +239,7 @@ def classify_mode(path_xy: np.ndarray) -> int:
     return mode_index(mode_codes(path_xy)[-1]) if len(path_xy) else -1
 
 
-class ObstacleAvoidanceEnv(gym.Env):
+class ObstacleAvoidanceEnv(TaskEnv):
     """See the module docstring."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
@@ -340,14 +340,3 @@ class ObstacleAvoidanceEnv(gym.Env):
                 "mode_code": self.code.copy(), "target": self.target.copy(), "diverged": diverged,
                 "reward_terms": {"success": float(success)}}
         return obs, float(success), contact or success, diverged, info
-
-    def set_path(self, setpoints: np.ndarray) -> None:
-        """Make the next `step` follow a high-rate stream: setpoints (M, 2) raw targets (m) equally spaced over
-        the control period, the last one due at its end (it should equal the step's action, which wins)."""
-        self._path = check_path(setpoints, self.action_space)
-
-    def render(self) -> np.ndarray | None:
-        return self._offscreen.render(self.data) if self.render_mode == "rgb_array" else None
-
-    def close(self) -> None:
-        self._offscreen.close()

@@ -50,7 +50,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from mpdiff.envs.base import Offscreen, advance, check_path, check_render_mode, point_on_path
+from mpdiff.envs.base import Offscreen, TaskEnv, advance, check_render_mode, point_on_path
 from mpdiff.envs.kinematics import apply_limits, tool_pose
 from mpdiff.tasks import TASKS
 
@@ -161,7 +161,7 @@ def rope_passed(points_mm: np.ndarray, centre_mm: np.ndarray, normal: np.ndarray
     return bool(side[near[0]] < 0 and side[near[-1]] > 0 and near[0] >= MIN_POINTS_THROUGH)
 
 
-class RopeThreadingEnv(gym.Env):
+class RopeThreadingEnv(TaskEnv):
     """See the module docstring. Raises ValueError for an aperture_mm outside (2, 8.7]."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -261,17 +261,6 @@ class RopeThreadingEnv(gym.Env):
         tip_distance = float(np.linalg.norm(self.rope_points()[0] - centre))
         info = {"is_success": success, "diverged": diverged, "limit_flags": flags, "tip_distance_mm": tip_distance}
         return self._obs(), 100.0 * success - 0.01 * tip_distance, success, diverged, info
-
-    def set_path(self, setpoints: np.ndarray) -> None:
-        """Make the next `step` follow a high-rate stream: setpoints (M, 4) raw actions equally spaced over the
-        control period, the last one due at its end (it should equal the step's action, which wins)."""
-        self._path = check_path(setpoints, self.action_space)
-
-    def render(self) -> np.ndarray | None:
-        return self._offscreen.render(self.data) if self.render_mode == "rgb_array" else None
-
-    def close(self) -> None:
-        self._offscreen.close()
 
 
 class RopeThreadingWideEnv(RopeThreadingEnv):
