@@ -1,12 +1,18 @@
-"""Scripted BTM demonstrations: the expert succeeds, `mpdiff demos` writes what `mpdiff info` and `train` read."""
+"""Scripted demonstrations: the experts succeed, `mpdiff demos` writes what `mpdiff info`, `train` and `eval` read."""
+
+import json
 
 import numpy as np
+import pytest
+from envfactories import SHORT, short_env
 
 from mpdiff.cli import main
 from mpdiff.envs.btm import TARGET_RADIUS_MM, BimanualTissueManipulationEnv
 from mpdiff.envs.experts.btm import V_MAX, BTMExpert
 from mpdiff.envs.record import record_episode
 from mpdiff.envs.rt import rope_passed
+from mpdiff.eval.evaluate import evaluate
+from mpdiff.eval.rollout import RolloutConfig
 from mpdiff.tasks import TASKS
 
 
@@ -80,3 +86,19 @@ def test_rt_demos_thread_the_rope_and_train(tmp_path, capsys) -> None:
     assert arrays is not None and summary["steps"] == 57
     assert main(["train", "--data", str(out), "--policy", "beso", "--preset", "tiny", "--steps", "2",
                  "--out", str(tmp_path / "run"), "--no-progress", "--data.val_fraction=0"]) == 0
+
+
+@pytest.mark.parametrize("task", ["glt", "ll"])
+def test_glt_and_ll_demos_train_and_evaluate_through_the_registry(tmp_path, task: str) -> None:
+    data, run = tmp_path / "data", tmp_path / "run"
+    assert main(["demos", "--task", task, "--num", "1", "--out", str(data), "--workers", "1", "--no-progress"]) == 0
+    assert main(["info", str(data)]) == 0
+    assert main(["train", "--data", str(data), "--task", task, "--policy", "mpd", "--preset", "tiny", "--steps", "2",
+                 "--out", str(run), "--no-progress", "--data.val_fraction=0"]) == 0
+    result = evaluate(run, RolloutConfig(task=task, episodes=1, workers=1), tmp_path / "eval.json", checkpoint="last",
+                      progress=False, latency_calls=2, make_env=short_env)
+    assert result["task"] == task and result["episodes"] == 1 and result["failed_episodes"] == [], result
+    episode = json.loads((tmp_path / "eval.episodes.jsonl").read_text())
+    assert 1 <= episode["steps"] <= SHORT and episode["failure"] is None, episode
+    assert {"glt": "max_phase", "ll": "max_overlap"}[task] in episode and episode["metrics"], episode
+    assert result["metrics"], result  # the paper's motion metrics over the episodes
