@@ -272,6 +272,39 @@ def _add_quickstart(sub: argparse._SubParsersAction) -> None:
     qs.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
+def _add_sweep(sub: argparse._SubParsersAction) -> None:
+    sw = sub.add_parser(
+        "sweep", formatter_class=_Formatter, help="a grid of runs: train and evaluate each, restartable",
+        description="Expand GRID.yaml (tasks x policies x presets x numbers of demonstrations x seeds, plus dotted"
+                    " overrides) into run directories OUT/TASK/POLICY/nDEMOS/seedK, record the scripted"
+                    " demonstrations each task needs once (OUT/data/TASK), then train and evaluate every run on"
+                    " held-out episodes (reset seeds 5000 + i unless the grid's eval says otherwise). Kill it at"
+                    " any moment and start it again: complete runs are kept, an interrupted training resumes from"
+                    " its last checkpoint. The grid's keys are documented in `python -c 'import mpdiff.sweep;"
+                    " help(mpdiff.sweep)'`.",
+        epilog="example grid (small.yaml):\n"
+               "  name: small\n  tasks: [oa]\n  policies: [mpd, dp_c]\n  seeds: [0, 1]\n  preset: tiny\n"
+               "  overrides: {train.steps: 30, train.eval_every: 0}\n  eval: {episodes: 2}\n"
+               "  data: {oa: ../shared/data/obstacle_avoidance}\n\n"
+               "examples:\n  mpdiff sweep small.yaml --out sweeps/small\n"
+               "  mpdiff sweep small.yaml --backend ray --address auto      # join a running Ray cluster")
+    sw.add_argument("grid", metavar="GRID.yaml", help="the grid file")
+    sw.add_argument("--out", default=None, metavar="DIR", help="the sweep's folder (default: sweeps/NAME)")
+    sw.add_argument("--backend", default="local", choices=("local", "ray", "slurm"),
+                    help="local: a process pool on this machine; ray: one Ray task per run (a local instance, or"
+                         " --address); slurm: one array job per run through submitit")
+    sw.add_argument("--address", default=None, metavar="ADDR", help="Ray cluster to join (ray backend)")
+    sw.add_argument("--max-parallel", type=_positive_int, default=None, metavar="K",
+                    help="runs at the same time (default: one per core)")
+    sw.add_argument("--threads", type=_positive_int, default=None, metavar="N",
+                    help="torch threads per run (default: cores // K, so that parallel runs do not oversubscribe"
+                         " the cores)")
+    sw.add_argument("--slurm", action="append", default=[], metavar="KEY=VALUE",
+                    help="a submitit parameter for the slurm backend, e.g. --slurm slurm_partition=gpu"
+                         " --slurm timeout_min=600 (repeatable)")
+    sw.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
 def _version() -> str:
     from mpdiff import __version__
 
@@ -301,6 +334,7 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_eval_demos(sub)
     _add_report(sub)
     _add_quickstart(sub)
+    _add_sweep(sub)
     return parser
 
 
@@ -339,13 +373,9 @@ def _cmd_train(args: argparse.Namespace, extra: list[str]) -> int:
         if (run_dir / "config.json").exists():
             raise InputError(f"--out: {run_dir} already holds a run; use --resume {run_dir} or another --out")
     print(json.dumps({"run_dir": str(run_dir), "device": str(device), **to_dict(cfg)}, indent=1), flush=True)
-    hook = None
-    if cfg.task and cfg.train.eval_every:
-        from mpdiff.eval.select import rollout_hook
+    from mpdiff.eval.select import selection_hook
 
-        hook = rollout_hook(cfg.task, cfg.dataset, episodes=cfg.train.eval_episodes, workers=2, seed=cfg.train.seed,
-                            min_entropy=cfg.train.eval_min_entropy)
-    result = train(cfg, run_dir, demos=demos, resume=bool(args.resume), device=device, eval_hook=hook,
+    result = train(cfg, run_dir, demos=demos, resume=bool(args.resume), device=device, eval_hook=selection_hook(cfg),
                    progress=not args.no_progress)
     vals = [r for r in result["records"] if r.get("kind") == "val"]
     summary = f"trained {result['step']} steps -> {run_dir}"
@@ -455,6 +485,24 @@ def _cmd_report(args: argparse.Namespace, extra: list[str]) -> int:
     return 0
 
 
+def _cmd_sweep(args: argparse.Namespace, extra: list[str]) -> int:
+    from mpdiff.config import parse_override
+    from mpdiff.sweep import sweep
+
+    if extra:
+        raise InputError(f"unrecognized arguments: {' '.join(extra)}")
+    slurm = {}
+    for text in args.slurm:
+        if "=" not in text:
+            raise InputError(f"--slurm: expected KEY=VALUE, got {text!r}")
+        key, value = parse_override("--" + text)
+        slurm[key] = value
+    records = sweep(args.grid, args.out, backend=args.backend, address=args.address, max_parallel=args.max_parallel,
+                    threads=args.threads, slurm=slurm, progress=not args.no_progress)
+    print(f"{len(records)} runs complete")
+    return 0
+
+
 def _cmd_quickstart(args: argparse.Namespace, extra: list[str]) -> int:
     from mpdiff.quickstart import quickstart
 
@@ -467,7 +515,8 @@ def _cmd_quickstart(args: argparse.Namespace, extra: list[str]) -> int:
 
 
 COMMANDS = {"latency": _cmd_latency, "train": _cmd_train, "info": _cmd_info, "demos": _cmd_demos,
-            "eval": _cmd_eval, "eval-demos": _cmd_eval_demos, "report": _cmd_report, "quickstart": _cmd_quickstart}
+            "eval": _cmd_eval, "eval-demos": _cmd_eval_demos, "report": _cmd_report, "quickstart": _cmd_quickstart,
+            "sweep": _cmd_sweep}
 
 
 def main(argv: list[str] | None = None) -> int:

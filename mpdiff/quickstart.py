@@ -10,8 +10,6 @@
 
 from __future__ import annotations
 
-import json
-import shutil
 import time
 from pathlib import Path
 
@@ -75,19 +73,16 @@ def quickstart(out: Path, *, task: str = "btm", policy: str = "mpd", demos: int 
 
 def _demonstrations(out: Path, task: str, demos: int, seed: int, workers: int, progress: bool) -> Path:
     """Step 1: OUT/data-TASK, recorded unless a complete one is there."""
-    from mpdiff.envs.record import record_demos
+    from mpdiff.envs.record import ensure_demos
 
     data = out / f"data-{task}"
     _say(f"1/4 {demos} scripted {task} demonstrations -> {data}")
-    if (data / "dataset.yaml").exists():
+    summary = ensure_demos(task, demos, data, seed=seed, workers=workers, progress=progress)
+    if summary is None:
         print(f"reusing {data}")
-        return data
-    tmp = out / f".data-{task}.partial"
-    shutil.rmtree(tmp, ignore_errors=True)
-    summary = record_demos(task, demos, tmp, seed=seed, workers=workers, progress=progress)
-    tmp.rename(data)
-    print(f"{summary['demos']} demonstrations, expert success rate {summary['success_rate']:.0%}, "
-          f"mean {summary['mean_steps']:.0f} steps")
+    else:
+        print(f"{summary['demos']} demonstrations, expert success rate {summary['success_rate']:.0%}, "
+              f"mean {summary['mean_steps']:.0f} steps")
     return data
 
 
@@ -95,19 +90,11 @@ def _train(run: Path, data: Path, task: str, policy: str, preset: str, steps: in
            progress: bool) -> None:
     """Step 2: train into `run`, or resume it, or reuse it when it is complete."""
     from mpdiff.runtime import resolve_device
-    from mpdiff.train import load_run_config, resolve_config, train
+    from mpdiff.sweep import ensure_trained
 
     dev = resolve_device(device)
     _say(f"2/4 train {policy} ({preset} profile) on {dev} on {data} -> {run}")
-    if not (run / "config.json").exists():
-        cfg, loaded = resolve_config(str(data), policy, preset, task=task, steps=steps, seed=seed)
-        train(cfg, run, demos=loaded, device=dev, progress=progress)
-        return
-    cfg = load_run_config(run)
-    state = run / "checkpoints" / "last" / "state.json"
-    done = json.loads(state.read_text()).get("step", 0) if state.exists() else 0
-    if done >= cfg.train.steps:
-        print(f"reusing {run} ({done} steps)")
-    else:
-        print(f"resuming {run} at step {done}")
-        train(cfg, run, resume=state.exists(), device=dev, progress=progress)
+    status = ensure_trained(run, data, policy, preset, task=task, steps=steps, seed=seed, device=dev,
+                            progress=progress)
+    if status != "trained":
+        print(f"{status}: {run}")

@@ -68,6 +68,7 @@ class Task:
     expert: str | None = None  # the scripted demonstrator's class, None when the task has none
     settle_steps: int = 0  # expert steps recorded after the first success
     action_aliases: dict[str, tuple[int, int]] = field(default_factory=dict)  # name -> action[a:b], stored too
+    paper_demos: int | None = None  # demonstrations the paper trained on (Table I); None: all there are
 
     def dataset_spec(self) -> dict[str, Any]:
         """The DatasetSpec fields of this task's data (what `mpdiff demos` writes to dataset.yaml)."""
@@ -131,6 +132,7 @@ BTM = Task(
     # on the threshold, so the expert keeps converging a little longer
     settle_steps=5,
     action_aliases={"left_pd_state_action": (0, 2), "right_pd_state_action": (2, 4)},
+    paper_demos=150,
 )
 
 
@@ -166,6 +168,7 @@ RT = Task(
     expert="mpdiff.envs.experts.rt:RTExpert",
     settle_steps=5,  # the expert pushes on after the rope first passes, as for BTM
     action_aliases={"gripper_tpsd_state_action": (0, 4)},
+    paper_demos=200,
 )
 
 # the same task with a 7.7 mm ring instead of the reference's 5.7 mm (the first version's was nominally 7.7 mm
@@ -210,6 +213,7 @@ GLT = Task(
     expert="mpdiff.envs.experts.glt:GLTExpert",
     settle_steps=5,  # the hook stays on the target a little after DONE, as BTM's expert keeps converging
     action_aliases={"gripper_tpsda_state_action": (0, 5), "cauter_tpsd_state_action": (5, 9)},
+    paper_demos=90,
 )
 
 
@@ -246,6 +250,7 @@ LL = Task(
     expert="mpdiff.envs.experts.ll:LLExpert",
     settle_steps=5,  # the expert keeps closing after the first success, as for BTM
     action_aliases={"loop_tpsdc_state_action": (0, 5)},
+    paper_demos=135,
 )
 
 

@@ -228,7 +228,8 @@ def plot_losses(records: list[dict], path: Path) -> None:
     ax.set_xlabel("optimiser step")
     ax.set_ylabel("loss")
     ax.grid(alpha=0.3)
-    ax.legend()
+    if ax.lines:
+        ax.legend()
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
@@ -379,6 +380,7 @@ class Trainer:
         if "cuda" in ckpt["rng"] and self.device.type == "cuda":
             torch.cuda.set_rng_state(ckpt["rng"]["cuda"], self.device)
         self.step, self.best = ckpt["state"]["step"], ckpt["state"]["best"]
+        self.window_loss, self.window_count = ckpt["state"].get("log_window", (0.0, 0))
         self.metrics = _Metrics(self.run_dir / "metrics.jsonl", self.ddp.main, self.step)
         self.last_log = time.perf_counter()
 
@@ -442,8 +444,9 @@ class Trainer:
     def checkpoint(self, name: str) -> None:
         if not self.ddp.main:
             return
+        # The partial logging window travels too, so that the first log after a resume averages the same steps.
         state = {"step": self.step, "best": self.best, "scheduler": self.scheduler.state_dict(),
-                 "policy_name": self.cfg.policy_name}
+                 "policy_name": self.cfg.policy_name, "log_window": [float(self.window_loss), self.window_count]}
         save_checkpoint(self.run_dir / "checkpoints" / name, model=self.policy.state_dict(),
                         ema=self.ema.state_dict(), optimizer=self.optimizer.state_dict(),
                         rng=_rng_state(self.noise, self.device), state=state)

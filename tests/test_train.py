@@ -86,7 +86,7 @@ def test_loaded_agent_acts_in_raw_units_within_the_demonstrations(run: Path) -> 
 
 @needs_oa
 def test_sigkill_then_resume_reproduces_the_uninterrupted_losses(tmp_path: Path) -> None:
-    args = ["--policy", "mpd", "--steps", "160", "--checkpoint-every", "25", "--train.log_every=5",
+    args = ["--policy", "mpd", "--steps", "160", "--checkpoint-every", "25", "--train.log_every=7",
             "--train.val_every=50"]
     straight, killed = tmp_path / "straight", tmp_path / "killed"
     proc = subprocess.Popen([*TRAIN, *args, "--out", str(killed)], stdout=subprocess.DEVNULL,

@@ -131,6 +131,21 @@ def record_demos(task: str, num: int, out: Path, seed: int = 0, workers: int = 1
     return summary
 
 
+def ensure_demos(task: str, num: int, out: Path, seed: int = 0, workers: int = 1,
+                 progress: bool = True) -> dict | None:
+    """`record_demos` into `out` unless a complete dataset is there: recorded under OUT.partial and renamed when
+    complete, so an interrupted recording starts again and a finished one is reused. Returns the recording's
+    summary, None when `out` was reused."""
+    out = Path(out)
+    if (out / "dataset.yaml").exists():
+        return None
+    tmp = out.with_name(f".{out.name}.partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    summary = record_demos(task, num, tmp, seed=seed, workers=workers, progress=progress)
+    tmp.rename(out)
+    return summary
+
+
 class _Serial:
     """A stand-in for a process pool when one worker is asked for."""
 

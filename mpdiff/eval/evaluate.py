@@ -117,7 +117,7 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:
 
 def _latency(agent: Agent, history: dict[str, np.ndarray], dt_out: float | None, calls: int) -> dict:
     g = torch.Generator(device=agent.device).manual_seed(0)
-    return time_calls(lambda: agent.act(history, dt_out=dt_out, generator=g), calls=calls, warmup=20,
+    return time_calls(lambda: agent.act(history, dt_out=dt_out, generator=g), calls=calls, warmup=min(20, calls),
                       device=agent.device)
 
 

@@ -19,7 +19,7 @@ from mpdiff.eval.evaluate import mode_summary
 from mpdiff.eval.rollout import RolloutConfig, rollout
 from mpdiff.policies.base import Policy
 from mpdiff.tasks import task_view
-from mpdiff.train import EvalHook
+from mpdiff.train import EvalHook, RunConfig
 
 SELECT_SEED = 1_000_000
 SELECT_RESET_SEED = 500_000
@@ -36,6 +36,15 @@ def selection_score(successes: int, episodes: int, entropy: float | None, min_en
         return rate
     weight = min(1.0, entropy / min_entropy) if min_entropy > 0 else 1.0
     return rate * weight + 1e-3 * entropy
+
+
+def selection_hook(cfg: RunConfig, workers: int = 2) -> EvalHook | None:
+    """The closed-loop checkpoint selection that a run's config asks for (a task and train.eval_every > 0), with
+    `workers` environment processes; None when it asks for none (`best` is then chosen by validation loss)."""
+    if not (cfg.task and cfg.train.eval_every):
+        return None
+    return rollout_hook(cfg.task, cfg.dataset, episodes=cfg.train.eval_episodes, workers=workers, seed=cfg.train.seed,
+                        min_entropy=cfg.train.eval_min_entropy)
 
 
 def rollout_hook(task: str, spec: DatasetSpec, *, episodes: int, workers: int, seed: int,

@@ -1,0 +1,337 @@
+"""`mpdiff sweep`: a grid of runs (tasks x policies x presets x numbers of demonstrations x seeds), trained and
+evaluated on local processes, Ray or SLURM, and restartable at any moment.
+
+    name: small
+    tasks: [oa]
+    policies: [mpd, dp_c]
+    seeds: [0, 1]
+    num_demos: [null]                 # null: all the demonstrations there are
+    preset: tiny                      # or presets: [tiny, cpu]
+    overrides: {train.steps: 30, train.eval_every: 0}
+    eval: {episodes: 2}               # also reset_seed (5000), checkpoints ([best, last]), workers (1),
+                                      # control_hz (the task's), latency_calls (200)
+    data: {oa: ../shared/data/obstacle_avoidance}   # tasks without a scripted demonstrator
+    record: {btm: 150}                # demonstrations to record (default: the most num_demos asks, else the paper's)
+
+Each run lives in OUT/TASK/POLICY[-PRESET]/nDEMOS/seedK (nall for all demonstrations; -PRESET only when the grid
+has several presets). Scripted demonstrations are recorded once per task into OUT/data/TASK with reset seeds 0,
+1, ... and shared by the runs. A run is complete when its `sweep.json` exists (written last, atomically); a
+restarted sweep skips complete runs, resumes interrupted trainings from their last checkpoint (a run killed before
+its first checkpoint starts again) and evaluates what is missing. Evaluation episode i resets with reset_seed + i
+(default 5000 + i), seeds that neither the demonstrations nor checkpoint selection (500000 + i) use.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import os
+import platform
+import shutil
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from mpdiff.errors import InputError
+
+BACKENDS = ("local", "ray", "slurm")
+
+
+@dataclass(frozen=True)
+class EvalSpec:
+    """How every run of a sweep is evaluated."""
+
+    episodes: int = 100
+    reset_seed: int = 5000  # episode i resets with reset_seed + i
+    checkpoints: tuple[str, ...] = ("best", "last")  # the paper reports the best; last is beside it
+    workers: int = 1  # environment processes per evaluation
+    control_hz: float | None = None  # None: the chunks are executed at the task's control rate
+    latency_calls: int = 200  # batch-1 calls timed per evaluation (the protocol's at least 200)
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A sweep's grid file (see the module docstring)."""
+
+    name: str
+    tasks: tuple[str, ...]
+    policies: tuple[str, ...]
+    seeds: tuple[int, ...] = (0,)
+    num_demos: tuple[int | None, ...] = (None,)
+    presets: tuple[str, ...] = ("cpu",)
+    overrides: dict[str, Any] = field(default_factory=dict)  # dotted keys, as `mpdiff train --section.key=value`
+    eval: EvalSpec = field(default_factory=EvalSpec)
+    data: dict[str, str] = field(default_factory=dict)  # task -> demonstrations folder
+    record: dict[str, int] = field(default_factory=dict)  # task -> demonstrations to record
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a sweep: everything `run_one` needs, so that it can travel to another process or machine."""
+
+    task: str
+    policy: str
+    preset: str
+    num_demos: int | None
+    seed: int
+    run_dir: str
+    data: str
+    overrides: dict[str, Any]
+    eval: EvalSpec
+    threads: int
+
+
+def load_grid(path: str | Path) -> Grid:
+    """Read and check a grid file. Raises InputError naming the file and the bad entry."""
+    from mpdiff.config import from_dict
+    from mpdiff.policies import POLICY_NAMES, PRESETS
+    from mpdiff.tasks import TASKS
+
+    path = Path(path)
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except FileNotFoundError as e:
+        raise InputError(f"{path}: no such grid file") from e
+    except yaml.YAMLError as e:
+        raise InputError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from e
+    if not isinstance(raw, dict):
+        raise InputError(f"{path}: a grid is a mapping with name, tasks and policies")
+    raw = dict(raw)
+    if "preset" in raw:
+        if "presets" in raw:
+            raise InputError(f"{path}: give preset or presets, not both")
+        raw["presets"] = [raw.pop("preset")]
+    for key in ("tasks", "policies", "seeds", "num_demos", "presets"):
+        if key in raw and not isinstance(raw[key], list):
+            raw[key] = [raw[key]]
+    missing = [k for k in ("name", "tasks", "policies") if k not in raw]
+    if missing:
+        raise InputError(f"{path}: missing {missing[0]!r}")
+    try:
+        grid = from_dict(Grid, raw)
+    except InputError as e:
+        raise InputError(f"{path}: {e}") from e
+    checks = [("tasks", grid.tasks, TASKS), ("policies", grid.policies, POLICY_NAMES),
+              ("presets", grid.presets, PRESETS)]
+    for key, values, known in checks:
+        bad = [v for v in values if v not in known]
+        if bad or not values:
+            raise InputError(f"{path}: {key}: {bad[0] if bad else 'empty'!r} is not one of {', '.join(known)}")
+    if any(n is not None and n < 1 for n in grid.num_demos):
+        raise InputError(f"{path}: num_demos: each must be >= 1 or null")
+    e = grid.eval
+    if e.episodes < 1 or e.latency_calls < 1 or not e.checkpoints or not set(e.checkpoints) <= {"best", "last"}:
+        raise InputError(f"{path}: eval: episodes and latency_calls must be >= 1, checkpoints among best, last")
+    if not grid.name.replace("-", "").replace("_", "").isalnum():
+        raise InputError(f"{path}: name: {grid.name!r} must be letters, digits, - or _")
+    return grid
+
+
+def run_dir(out: Path, grid: Grid, task: str, policy: str, preset: str, num_demos: int | None, seed: int) -> Path:
+    """OUT/TASK/POLICY[-PRESET]/nDEMOS/seedK."""
+    name = policy if len(grid.presets) == 1 else f"{policy}-{preset}"
+    return out / task / name / f"n{'all' if num_demos is None else num_demos}" / f"seed{seed}"
+
+
+def expand(grid: Grid, out: Path, data: dict[str, Path], threads: int) -> list[RunSpec]:
+    """Every run of the grid, in a fixed order (task, policy, preset, demonstrations, seed)."""
+    axes = itertools.product(grid.tasks, grid.policies, grid.presets, grid.num_demos, grid.seeds)
+    return [RunSpec(task=t, policy=p, preset=pr, num_demos=n, seed=s, run_dir=str(run_dir(out, grid, t, p, pr, n, s)),
+                    data=str(data[t]), overrides=dict(grid.overrides), eval=grid.eval, threads=threads)
+            for t, p, pr, n, s in axes]
+
+
+def prepare_data(grid: Grid, out: Path, workers: int = 1, progress: bool = True) -> dict[str, Path]:
+    """The demonstrations folder of each task: the grid's `data` entry, else OUT/data/TASK recorded once by the
+    task's scripted demonstrator (as many as `record` says, else the most num_demos asks, else the paper's)."""
+    from mpdiff.envs.record import ensure_demos
+    from mpdiff.tasks import get_task
+
+    folders = {}
+    for task in grid.tasks:
+        if task in grid.data:
+            folders[task] = Path(grid.data[task])
+            if not folders[task].is_dir():
+                raise InputError(f"data: {task}: {folders[task]} is not a folder of demonstrations")
+            continue
+        spec = get_task(task)
+        if spec.expert is None:
+            raise InputError(f"data: {task} has no scripted demonstrator; name its demonstrations in the grid's data")
+        asked = [n for n in grid.num_demos if n is not None]
+        num = grid.record.get(task) or (max(asked) if asked else spec.paper_demos)
+        folders[task] = out / "data" / task
+        summary = ensure_demos(task, num, folders[task], seed=0, workers=workers, progress=progress)
+        if summary is not None:
+            print(f"{task}: {summary['demos']} demonstrations -> {folders[task]}", flush=True)
+    return folders
+
+
+def ensure_trained(run: Path, data: str | Path, policy: str, preset: str, *, task: str | None = None,
+                   num_demos: int | None = None, overrides: dict[str, Any] | None = None, steps: int | None = None,
+                   seed: int = 0, device: Any = "cpu", progress: bool = True) -> str:
+    """Train `run` to its last step: a new run, a resumed one (from its last checkpoint; a run killed before its
+    first checkpoint starts again) or one already complete. Checkpoints are chosen by closed-loop success when the
+    config asks for it (train.eval_every with a task). Returns "trained", "resumed" or "complete"."""
+    import torch
+
+    from mpdiff.eval.select import selection_hook
+    from mpdiff.train import load_run_config, resolve_config, train
+
+    device = torch.device(device) if isinstance(device, str) else device
+    run = Path(run)
+    state = run / "checkpoints" / "last" / "state.json"
+    if (run / "config.json").exists() and not state.exists():
+        shutil.rmtree(run)
+    if not (run / "config.json").exists():
+        cfg, demos = resolve_config(str(data), policy, preset, task=task, num_demos=num_demos,
+                                    overrides=overrides or {}, steps=steps, seed=seed)
+        train(cfg, run, demos=demos, device=device, eval_hook=selection_hook(cfg), progress=progress)
+        return "trained"
+    cfg = load_run_config(run)
+    if json.loads(state.read_text()).get("step", 0) >= cfg.train.steps:
+        return "complete"
+    train(cfg, run, resume=True, device=device, eval_hook=selection_hook(cfg), progress=progress)
+    return "resumed"
+
+
+def result_path(spec: RunSpec, checkpoint: str) -> Path:
+    e = spec.eval
+    return Path(spec.run_dir) / "eval" / f"sweep-{checkpoint}-{e.reset_seed}-{e.episodes}.json"
+
+
+def run_one(spec: RunSpec) -> dict:
+    """Train (or resume) and evaluate one run with `spec.threads` torch threads; writes RUN/sweep.json last and
+    returns it. A complete run is returned as it is."""
+    from mpdiff.eval.evaluate import evaluate
+    from mpdiff.eval.rollout import RolloutConfig
+    from mpdiff.io import write_json_atomic
+    from mpdiff.runtime import machine_info, set_threads
+
+    done = Path(spec.run_dir) / "sweep.json"
+    if done.exists():
+        return json.loads(done.read_text())
+    set_threads(spec.threads)
+    start = time.perf_counter()
+    status = ensure_trained(Path(spec.run_dir), spec.data, spec.policy, spec.preset, task=spec.task,
+                            num_demos=spec.num_demos, overrides=spec.overrides, seed=spec.seed, progress=False)
+    trained = time.perf_counter()
+    results = {}
+    for checkpoint in spec.eval.checkpoints:
+        path = result_path(spec, checkpoint)
+        if not path.exists():
+            cfg = RolloutConfig(task=spec.task, episodes=spec.eval.episodes, reset_seed=spec.eval.reset_seed,
+                                workers=spec.eval.workers, control_hz=spec.eval.control_hz)
+            evaluate(spec.run_dir, cfg, path, checkpoint=checkpoint, progress=False, force=True,
+                     latency_calls=spec.eval.latency_calls)
+        r = json.loads(path.read_text())
+        results[checkpoint] = {"file": str(path.relative_to(spec.run_dir)), "successes": r["successes"],
+                               "episodes": r["episodes"], "success_rate": r["success_rate"],
+                               "training_steps": r["training_steps"]}
+    record = {"spec": dataclasses.asdict(spec), "results": results, "training": status,
+              "train_s": trained - start, "wall_s": time.perf_counter() - start, "host": platform.node(),
+              "machine": machine_info()}
+    write_json_atomic(done, record)
+    return record
+
+
+def _say(record: dict) -> str:
+    s = record["spec"]
+    rates = ", ".join(f"{k} {v['successes']}/{v['episodes']}" for k, v in record["results"].items())
+    return f"{s['task']} {s['policy']} {s['preset']} n{s['num_demos'] or 'all'} seed{s['seed']}: {rates} " \
+           f"({record['wall_s'] / 60:.1f} min)"
+
+
+def run_local(specs: list[RunSpec], max_parallel: int) -> list[dict]:
+    """Each run in a process of a pool of `max_parallel` (spawned, so that no torch state is shared)."""
+    import multiprocessing as mp
+
+    if max_parallel == 1:
+        return [_print(run_one(s)) for s in specs]
+    records = []
+    with ProcessPoolExecutor(max_parallel, mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(run_one, s) for s in specs]
+        for future in as_completed(futures):
+            records.append(_print(future.result()))
+    return records
+
+
+def run_ray(specs: list[RunSpec], address: str | None, max_parallel: int) -> list[dict]:
+    """One Ray task per run asking for `threads` CPUs: a local Ray instance, or the cluster at `address`."""
+    try:
+        import ray
+    except ImportError as e:
+        raise InputError("--backend ray: Ray is not installed; pip install 'mpdiff[ray]'") from e
+    started = not ray.is_initialized()
+    if started:
+        # A local instance's workers run at nice 0: at Ray's default of 15 they starve beside any busy process
+        # (a pure-Python loop ran 23x slower, `import torch` took 70 s instead of 3, with two jobs on 2 cores).
+        local = {} if address else {"num_cpus": max_parallel * specs[0].threads,
+                                    "_system_config": {"worker_niceness": 0}}
+        ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False, **local)
+    try:
+        remote = ray.remote(num_cpus=specs[0].threads)(run_one)
+        pending = {remote.remote(s): s for s in specs}
+        records = []
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                pending.pop(ref)
+                records.append(_print(ray.get(ref)))
+        return records
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def run_slurm(specs: list[RunSpec], folder: Path, params: dict[str, Any]) -> list[dict]:
+    """One SLURM array job per run through submitit (folder: its logs); `params` go to update_parameters
+    (e.g. slurm_partition, timeout_min)."""
+    try:
+        import submitit
+    except ImportError as e:
+        raise InputError("--backend slurm: submitit is not installed; pip install 'mpdiff[slurm]'") from e
+    executor = submitit.AutoExecutor(folder=str(folder))
+    executor.update_parameters(cpus_per_task=specs[0].threads, **params)
+    jobs = executor.map_array(run_one, specs)
+    return [_print(job.result()) for job in jobs]
+
+
+def _print(record: dict) -> dict:
+    print(_say(record), flush=True)
+    return record
+
+
+def sweep(grid_path: str | Path, out: str | Path | None = None, *, backend: str = "local", address: str | None = None,
+          max_parallel: int | None = None, threads: int | None = None, slurm: dict[str, Any] | None = None,
+          progress: bool = True) -> list[dict]:
+    """Run the grid into `out` (default sweeps/NAME) and return one record per run, in the grid's order.
+
+    Without `threads`, the cores are shared out: max_parallel runs (default: one per core) with cores //
+    max_parallel torch threads each, so that parallel runs do not oversubscribe the machine."""
+    if backend not in BACKENDS:
+        raise InputError(f"--backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
+    grid = load_grid(grid_path)
+    out = Path(out or Path("sweeps") / grid.name)
+    cores = os.cpu_count() or 1
+    max_parallel = max(1, max_parallel or cores)
+    threads = threads or max(1, cores // max_parallel)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "grid.yaml").write_text(Path(grid_path).read_text())
+    data = prepare_data(grid, out, workers=min(max_parallel, 2), progress=progress)
+    specs = expand(grid, out, data, threads)
+    todo = [s for s in specs if not (Path(s.run_dir) / "sweep.json").exists()]
+    print(f"sweep {grid.name}: {len(specs)} runs, {len(specs) - len(todo)} complete, {len(todo)} to do "
+          f"({backend}, {max_parallel} in parallel x {threads} torch threads) -> {out}", flush=True)
+    if todo:
+        if backend == "local":
+            run_local(todo, max_parallel)
+        elif backend == "ray":
+            run_ray(todo, address, max_parallel)
+        else:
+            run_slurm(todo, out / "slurm", slurm or {})
+    return [json.loads((Path(s.run_dir) / "sweep.json").read_text()) for s in specs]

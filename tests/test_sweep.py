@@ -1,0 +1,153 @@
+"""`mpdiff sweep`: grid files, run directories, and a small grid through the local and the Ray backend, killed
+in the middle and restarted."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from paths import OA, needs_oa
+
+from mpdiff.cli import main
+from mpdiff.sweep import expand, load_grid
+
+GRID = """name: small
+tasks: [oa]
+policies: [mpd, dp_t]
+seeds: [0, 1]
+num_demos: [8]
+preset: tiny
+overrides: {{train.steps: 20, train.checkpoint_every: 5, train.val_every: 10, train.eval_every: 0}}
+eval: {{episodes: 1, latency_calls: 2, checkpoints: [last]}}
+data: {{oa: {oa}}}
+"""
+# What differs between two runs of the same grid: timings, the machine and where the files are.
+VOLATILE = {"wall_s", "latency_ms", "machine", "run", "git_commit", "git_dirty", "demos", "files"}
+
+
+def write_grid(path: Path, **replace: str) -> Path:
+    text = GRID.format(oa=OA)
+    for key, value in replace.items():
+        text = "\n".join(f"{key}: {value}" if line.startswith(f"{key}:") else line for line in text.splitlines())
+    path.write_text(text + "\n")
+    return path
+
+
+def outcome(out: Path) -> dict:
+    """Per run: its evaluation without the volatile fields, and its training losses."""
+    runs = {}
+    for done in sorted(out.glob("*/*/*/*/sweep.json")):
+        run = done.parent
+        result = json.loads((run / "eval" / "sweep-last-5000-1.json").read_text())
+        losses = [(r["step"], r["loss"]) for r in map(json.loads, (run / "metrics.jsonl").read_text().splitlines())
+                  if r.get("kind") in ("train", "val")]
+        runs[str(run.relative_to(out))] = ({k: v for k, v in result.items() if k not in VOLATILE}, losses)
+    return runs
+
+
+def assert_same(a, b, where: str) -> None:
+    """Equal structure and values; floats to 1e-5 relative (two processes can round a float32 reduction
+    differently: a validation loss differed in its 8th digit between a Ray worker and the sweep's process)."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys(), (where, a, b)
+        for k in a:
+            assert_same(a[k], b[k], f"{where}/{k}")
+    elif isinstance(a, (list, tuple)):
+        assert isinstance(b, (list, tuple)) and len(a) == len(b), (where, a, b)
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_same(x, y, f"{where}[{i}]")
+    elif isinstance(a, float) and not isinstance(b, bool):
+        assert b == pytest.approx(a, rel=1e-5, abs=1e-9, nan_ok=True), (where, a, b)
+    else:
+        assert a == b, (where, a, b)
+
+
+def test_grid_errors_exit_2_naming_the_file(tmp_path: Path, capsys) -> None:
+    cases = {"unknown key": ("bogus: 1\nname: x\ntasks: [btm]\npolicies: [mpd]\n", "bogus"),
+             "unknown task": ("name: x\ntasks: [nope]\npolicies: [mpd]\n", "nope"),
+             "missing policies": ("name: x\ntasks: [btm]\n", "policies"),
+             "bad checkpoint": ("name: x\ntasks: [btm]\npolicies: [mpd]\neval: {checkpoints: [first]}\n", "eval"),
+             "not yaml": ("name: [x\n", "YAML")}
+    for name, (text, needle) in cases.items():
+        grid = tmp_path / f"{name.replace(' ', '_')}.yaml"
+        grid.write_text(text)
+        capsys.readouterr()
+        assert main(["sweep", str(grid), "--out", str(tmp_path / "out")]) == 2, name
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and str(grid) in err[0] and needle in err[0], (name, err)
+    assert main(["sweep", str(tmp_path / "none.yaml")]) == 2
+    assert "no such grid file" in capsys.readouterr().err
+
+
+def test_runs_expand_into_fixed_directories(tmp_path: Path) -> None:
+    grid = load_grid(write_grid(tmp_path / "g.yaml", num_demos="[8, null]"))
+    specs = expand(grid, tmp_path, {"oa": OA}, threads=1)
+    names = [str(Path(s.run_dir).relative_to(tmp_path)) for s in specs]
+    assert names == [f"oa/{p}/{n}/seed{s}" for p in ("mpd", "dp_t") for n in ("n8", "nall") for s in (0, 1)]
+    (tmp_path / "p.yaml").write_text((tmp_path / "g.yaml").read_text().replace("preset: tiny", "presets: [tiny, cpu]"))
+    specs = expand(load_grid(tmp_path / "p.yaml"), tmp_path, {"oa": OA}, threads=1)
+    assert {Path(s.run_dir).parts[-3] for s in specs} == {"mpd-tiny", "mpd-cpu", "dp_t-tiny", "dp_t-cpu"}
+
+
+SERIAL = ["--max-parallel", "1", "--threads", "1", "--no-progress"]
+shares_reference = pytest.mark.xdist_group("sweep-reference")  # on one pytest-xdist worker: one reference sweep
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    """The small grid swept without interruption on the local backend, and its outcome."""
+    root = tmp_path_factory.mktemp("sweep")
+    grid = write_grid(root / "small.yaml")
+    assert main(["sweep", str(grid), "--out", str(root / "uninterrupted"), *SERIAL]) == 0
+    runs = outcome(root / "uninterrupted")
+    assert len(runs) == 4
+    return grid, runs
+
+
+@needs_oa
+@shares_reference
+def test_a_sweep_killed_and_restarted_gives_the_uninterrupted_results(reference, tmp_path: Path) -> None:
+    grid, expected = reference
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "mpdiff.cli", "sweep", str(grid), "--out", str(out), *SERIAL]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    second = out / "oa" / "mpd" / "n8" / "seed1"
+    deadline = time.time() + 300
+    while time.time() < deadline and not (second / "checkpoints" / "last" / "state.json").exists():
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGKILL)  # the sweep and its environment workers, in the middle of run 2
+    proc.wait()
+    assert (out / "oa" / "mpd" / "n8" / "seed0" / "sweep.json").exists() and not (second / "sweep.json").exists()
+    first = (out / "oa" / "mpd" / "n8" / "seed0" / "sweep.json").stat().st_mtime_ns
+    assert main(["sweep", str(grid), "--out", str(out), *SERIAL]) == 0
+    assert (out / "oa" / "mpd" / "n8" / "seed0" / "sweep.json").stat().st_mtime_ns == first  # kept, not redone
+    assert json.loads((second / "sweep.json").read_text())["training"] == "resumed"
+    assert_same(outcome(out), expected, "killed and restarted against uninterrupted")
+
+
+@needs_oa
+@shares_reference
+def test_the_ray_backend_gives_the_local_results(reference, tmp_path: Path) -> None:
+    pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'mpdiff[ray]')")
+    grid, expected = reference
+    out = tmp_path / "ray"
+    assert main(["sweep", str(grid), "--out", str(out), "--backend", "ray", "--max-parallel", "2", "--threads", "1",
+                 "--no-progress"]) == 0
+    assert_same(outcome(out), expected, "a local Ray instance against the local backend")
+
+
+def test_missing_backends_say_what_to_install(tmp_path: Path, capsys, monkeypatch) -> None:
+    monkeypatch.setitem(sys.modules, "submitit", None)  # importing it raises ImportError
+    grid = write_grid(tmp_path / "g.yaml", tasks="[btm]", policies="[mpd]", seeds="[0]", num_demos="[1]")
+    (tmp_path / "out" / "data" / "btm").mkdir(parents=True)
+    (tmp_path / "out" / "data" / "btm" / "dataset.yaml").write_text("{}")  # skip the recording
+    capsys.readouterr()
+    assert main(["sweep", str(grid), "--out", str(tmp_path / "out"), "--backend", "slurm"]) == 2
+    assert "pip install 'mpdiff[slurm]'" in capsys.readouterr().err
+    monkeypatch.setitem(sys.modules, "ray", None)
+    assert main(["sweep", str(grid), "--out", str(tmp_path / "out"), "--backend", "ray"]) == 2
+    assert "pip install 'mpdiff[ray]'" in capsys.readouterr().err
