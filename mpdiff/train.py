@@ -344,7 +344,7 @@ class Trainer:
         self.step, self.best = 0, {"score": -math.inf, "step": None}
         self.by_eval = eval_hook is not None and tc.eval_every > 0  # closed-loop success chooses `best`
         self.window_loss, self.window_count, self.last_log, self.last_mean = 0.0, 0, time.perf_counter(), math.nan
-        self.last_plot = -math.inf
+        self.last_plot = time.perf_counter()  # a run shorter than PLOT_EVERY_S draws one plot, its last
 
     def start(self) -> None:
         """A new run: write config.json, normalizer.json and the info record."""

@@ -38,9 +38,9 @@ def train(policy: mpdiff.policies.base.Policy, steps: int, seed: int = 0) -> lis
 
 # Training steps per variant: the fewest that pass every check below on training seeds 0, 1 and 2 with a margin
 # (this file's `train`, seeds 0-2 in place of 0, 2026-12-17): MPD's 3 Euler steps leave 27-31 % of samples
-# between the modes after 700 steps, hence 1000; DP-C's median error is 0.21-0.24 after 250 steps and 0.06-0.12
-# after 400; after their steps here BESO's is 0.05, DP-T's 0.02, MPD's U-Net 0.06-0.07.
-STEPS = {"mpd": 1000, "mpd_mlp": 1000, "beso": 600, "dp_t": 500, "dp_c": 400, "mpd_unet": 250}
+# between the modes after 700 steps, hence 1000 (MLP-MPD: 17-20 % at 700); DP-C's median error is 0.21-0.24 after
+# 250 steps and 0.06-0.12 after 400; after their steps here BESO's is 0.05, DP-T's 0.02, MPD's U-Net 0.06-0.07.
+STEPS = {"mpd": 1000, "mpd_mlp": 700, "beso": 600, "dp_t": 500, "dp_c": 400, "mpd_unet": 250}
 
 
 @functools.cache

@@ -21,7 +21,7 @@ policies: [mpd, dp_t]
 seeds: [0, 1]
 num_demos: [8]
 preset: tiny
-overrides: {{train.steps: 20, train.checkpoint_every: 5, train.val_every: 10, train.eval_every: 0}}
+overrides: {{train.steps: 20, train.checkpoint_every: 10, train.val_every: 10, train.eval_every: 0}}
 eval: {{episodes: 1, latency_calls: 2, checkpoints: [last]}}
 data: {{oa: {oa}}}
 """
