@@ -320,8 +320,10 @@ def sweep(grid_path: str | Path, out: str | Path | None = None, *, backend: str 
     cores = os.cpu_count() or 1
     max_parallel = max(1, max_parallel or cores)
     threads = threads or max(1, cores // max_parallel)
+    from mpdiff.io import write_bytes_atomic
+
     out.mkdir(parents=True, exist_ok=True)
-    (out / "grid.yaml").write_text(Path(grid_path).read_text())
+    write_bytes_atomic(out / "grid.yaml", Path(grid_path).read_bytes())  # what the sweep ran, beside its runs
     data = prepare_data(grid, out, workers=min(max_parallel, 2), progress=progress)
     specs = expand(grid, out, data, threads)
     todo = [s for s in specs if not (Path(s.run_dir) / "sweep.json").exists()]
