@@ -35,8 +35,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from mpdiff.errors import InputError
 
 BACKENDS = ("local", "ray", "slurm")
@@ -89,19 +87,15 @@ class RunSpec:
 def load_grid(path: str | Path) -> Grid:
     """Read and check a grid file. Raises InputError naming the file and the bad entry."""
     from mpdiff.config import from_dict
+    from mpdiff.io import read_yaml_mapping
     from mpdiff.policies import POLICY_NAMES, PRESETS
     from mpdiff.tasks import TASKS
 
     path = Path(path)
     try:
-        raw = yaml.safe_load(path.read_text())
+        raw = read_yaml_mapping(path, "name, tasks, policies, ... (a sweep grid)")
     except FileNotFoundError as e:
         raise InputError(f"{path}: no such grid file") from e
-    except yaml.YAMLError as e:
-        raise InputError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from e
-    if not isinstance(raw, dict):
-        raise InputError(f"{path}: a grid is a mapping with name, tasks and policies")
-    raw = dict(raw)
     if "preset" in raw:
         if "presets" in raw:
             raise InputError(f"{path}: give preset or presets, not both")

@@ -9,10 +9,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
-
 from mpdiff.config import from_dict
 from mpdiff.errors import InputError
+from mpdiff.io import read_yaml_mapping
 from mpdiff.tasks import TASKS
 
 NORMALIZATIONS = ("minmax", "standard")
@@ -70,12 +69,7 @@ def load_spec(data_dir: Path, task: str | None) -> DatasetSpec:
     if task is not None and task not in TASKS:
         raise InputError(f"--task: unknown task {task!r}; known: {', '.join(TASKS)}")
     if path.exists():
-        try:
-            values = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as e:
-            raise InputError(f"{path}: not valid YAML: {' '.join(str(e).split())}") from e
-        if not isinstance(values, dict):
-            raise InputError(f"{path}: expected a mapping of DatasetSpec fields")
+        values = read_yaml_mapping(path, "DatasetSpec fields")
         try:
             return from_dict(DatasetSpec, values)
         except InputError as e:
