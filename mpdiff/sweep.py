@@ -300,6 +300,21 @@ def _print(record: dict) -> dict:
     return record
 
 
+def _check_same_settings(grid: Grid, previous: Path) -> None:
+    """A sweep folder takes more tasks, policies, seeds or numbers of demonstrations, but not other settings:
+    overrides, presets, eval, data and record do not show in the run directories' names, so a complete run made
+    with other settings would be kept as if it were one of this grid's."""
+    if not previous.exists():
+        return
+    axes = {"name": "", "tasks": (), "policies": (), "seeds": (), "num_demos": ()}
+    old = dataclasses.replace(load_grid(previous), **axes)
+    new = dataclasses.replace(grid, **axes)
+    differ = [f.name for f in dataclasses.fields(Grid) if getattr(old, f.name) != getattr(new, f.name)]
+    if differ:
+        raise InputError(f"--out: {previous.parent} holds a sweep with other {', '.join(differ)} ({previous}); "
+                         "choose another --out")
+
+
 def sweep(grid_path: str | Path, out: str | Path | None = None, *, backend: str = "local", address: str | None = None,
           max_parallel: int | None = None, threads: int | None = None, slurm: dict[str, Any] | None = None,
           progress: bool = True) -> list[dict]:
@@ -316,6 +331,7 @@ def sweep(grid_path: str | Path, out: str | Path | None = None, *, backend: str 
     threads = threads or max(1, cores // max_parallel)
     from mpdiff.io import write_bytes_atomic
 
+    _check_same_settings(grid, out / "grid.yaml")
     out.mkdir(parents=True, exist_ok=True)
     write_bytes_atomic(out / "grid.yaml", Path(grid_path).read_bytes())  # what the sweep ran, beside its runs
     data = prepare_data(grid, out, workers=min(max_parallel, 2), progress=progress)

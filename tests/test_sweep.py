@@ -81,6 +81,15 @@ def test_grid_errors_exit_2_naming_the_file(tmp_path: Path, capsys) -> None:
         assert len(err) == 1 and str(grid) in err[0] and needle in err[0], (name, err)
     assert main(["sweep", str(tmp_path / "none.yaml")]) == 2
     assert "no such grid file" in capsys.readouterr().err
+    # a folder that holds a sweep with other settings (here: overrides) takes no runs of this grid
+    out = tmp_path / "used"
+    out.mkdir()
+    write_grid(out / "grid.yaml")
+    grid = write_grid(tmp_path / "other.yaml", overrides="{train.steps: 99}", seeds="[0, 1, 2]")
+    assert main(["sweep", str(grid), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds a sweep with other overrides" in err[0], err
+    assert sorted(p.name for p in out.iterdir()) == ["grid.yaml"]
 
 
 def test_runs_expand_into_fixed_directories(tmp_path: Path) -> None:
