@@ -499,8 +499,10 @@ def _cmd_sweep(args: argparse.Namespace, extra: list[str]) -> int:
         slurm[key] = value
     records = sweep(args.grid, args.out, backend=args.backend, address=args.address, max_parallel=args.max_parallel,
                     threads=args.threads, slurm=slurm, progress=not args.no_progress)
-    print(f"{len(records)} runs complete")
-    return 0
+    failed = [r for r in records if "error" in r]
+    print(f"{len(records) - len(failed)} runs complete" + (f", {len(failed)} failed (started again on a restart)"
+                                                           if failed else ""))
+    return 1 if failed else 0
 
 
 def _cmd_quickstart(args: argparse.Namespace, extra: list[str]) -> int:

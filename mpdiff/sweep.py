@@ -233,11 +233,29 @@ def run_one(spec: RunSpec) -> dict:
     return record
 
 
+def run_guarded(spec: RunSpec) -> dict:
+    """`run_one`, with a failure recorded instead of raised: RUN/sweep-error.json and the returned record carry
+    "error", so that one bad run does not stop the others. A restart tries the run again."""
+    from mpdiff.io import write_json_atomic
+
+    error = Path(spec.run_dir) / "sweep-error.json"
+    try:
+        record = run_one(spec)
+    except Exception as e:  # noqa: BLE001 (any failure of one run; KeyboardInterrupt still stops the sweep)
+        record = {"spec": dataclasses.asdict(spec), "error": f"{type(e).__name__}: {e}"}
+        write_json_atomic(error, record)
+        return record
+    error.unlink(missing_ok=True)
+    return record
+
+
 def _say(record: dict) -> str:
     s = record["spec"]
+    name = f"{s['task']} {s['policy']} {s['preset']} n{s['num_demos'] or 'all'} seed{s['seed']}"
+    if "error" in record:
+        return f"{name}: FAILED ({record['error'].splitlines()[0]}; {Path(s['run_dir']) / 'sweep-error.json'})"
     rates = ", ".join(f"{k} {v['successes']}/{v['episodes']}" for k, v in record["results"].items())
-    return f"{s['task']} {s['policy']} {s['preset']} n{s['num_demos'] or 'all'} seed{s['seed']}: {rates} " \
-           f"({record['wall_s'] / 60:.1f} min)"
+    return f"{name}: {rates} ({record['wall_s'] / 60:.1f} min)"
 
 
 def run_local(specs: list[RunSpec], max_parallel: int) -> list[dict]:
@@ -245,10 +263,10 @@ def run_local(specs: list[RunSpec], max_parallel: int) -> list[dict]:
     import multiprocessing as mp
 
     if max_parallel == 1:
-        return [_print(run_one(s)) for s in specs]
+        return [_print(run_guarded(s)) for s in specs]
     records = []
     with ProcessPoolExecutor(max_parallel, mp_context=mp.get_context("spawn")) as pool:
-        futures = [pool.submit(run_one, s) for s in specs]
+        futures = [pool.submit(run_guarded, s) for s in specs]
         for future in as_completed(futures):
             records.append(_print(future.result()))
     return records
@@ -268,7 +286,7 @@ def run_ray(specs: list[RunSpec], address: str | None, max_parallel: int) -> lis
                                     "_system_config": {"worker_niceness": 0}}
         ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False, **local)
     try:
-        remote = ray.remote(num_cpus=specs[0].threads)(run_one)
+        remote = ray.remote(num_cpus=specs[0].threads)(run_guarded)
         pending = {remote.remote(s): s for s in specs}
         records = []
         while pending:
@@ -291,7 +309,7 @@ def run_slurm(specs: list[RunSpec], folder: Path, params: dict[str, Any]) -> lis
         raise InputError("--backend slurm: submitit is not installed; pip install 'mpdiff[slurm]'") from e
     executor = submitit.AutoExecutor(folder=str(folder))
     executor.update_parameters(cpus_per_task=specs[0].threads, **params)
-    jobs = executor.map_array(run_one, specs)
+    jobs = executor.map_array(run_guarded, specs)
     return [_print(job.result()) for job in jobs]
 
 
@@ -318,7 +336,8 @@ def _check_same_settings(grid: Grid, previous: Path) -> None:
 def sweep(grid_path: str | Path, out: str | Path | None = None, *, backend: str = "local", address: str | None = None,
           max_parallel: int | None = None, threads: int | None = None, slurm: dict[str, Any] | None = None,
           progress: bool = True) -> list[dict]:
-    """Run the grid into `out` (default sweeps/NAME) and return one record per run, in the grid's order.
+    """Run the grid into `out` (default sweeps/NAME) and return one record per run, in the grid's order (a failed
+    run's record carries "error").
 
     Without `threads`, the cores are shared out: max_parallel runs (default: one per core) with cores //
     max_parallel torch threads each, so that parallel runs do not oversubscribe the machine."""
@@ -346,4 +365,8 @@ def sweep(grid_path: str | Path, out: str | Path | None = None, *, backend: str 
             run_ray(todo, address, max_parallel)
         else:
             run_slurm(todo, out / "slurm", slurm or {})
-    return [json.loads((Path(s.run_dir) / "sweep.json").read_text()) for s in specs]
+    records = []
+    for s in specs:
+        done, error = Path(s.run_dir) / "sweep.json", Path(s.run_dir) / "sweep-error.json"
+        records.append(json.loads((done if done.exists() else error).read_text()))
+    return records

@@ -149,6 +149,20 @@ def test_the_ray_backend_gives_the_local_results(reference, tmp_path: Path) -> N
     assert_same(outcome(out), expected, "a local Ray instance against the local backend")
 
 
+@needs_oa
+def test_a_failing_run_is_recorded_and_the_others_go_on(tmp_path: Path, capsys) -> None:
+    grid = write_grid(tmp_path / "g.yaml", overrides="{net.bogus: 1}", seeds="[0]")  # every run fails to configure
+    capsys.readouterr()
+    assert main(["sweep", str(grid), "--out", str(tmp_path / "out"), *SERIAL]) == 1
+    lines = capsys.readouterr().out.splitlines()
+    assert sum("FAILED (InputError" in line and "bogus" in line for line in lines) == 2, lines
+    assert lines[-1] == "0 runs complete, 2 failed (started again on a restart)"
+    for policy in ("mpd", "dp_t"):
+        run = tmp_path / "out" / "oa" / policy / "n8" / "seed0"
+        assert "bogus" in json.loads((run / "sweep-error.json").read_text())["error"]
+        assert not (run / "sweep.json").exists()
+
+
 def test_missing_backends_say_what_to_install(tmp_path: Path, capsys, monkeypatch) -> None:
     monkeypatch.setitem(sys.modules, "submitit", None)  # importing it raises ImportError
     grid = write_grid(tmp_path / "g.yaml", tasks="[btm]", policies="[mpd]", seeds="[0]", num_demos="[1]")
