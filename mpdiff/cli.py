@@ -299,6 +299,8 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     sw.add_argument("--threads", type=_positive_int, default=None, metavar="N",
                     help="torch threads per run (default: cores // K, so that parallel runs do not oversubscribe"
                          " the cores)")
+    sw.add_argument("--device", default="cpu", metavar="DEV",
+                    help="cpu, cuda or cuda:N for every run; with cuda, Ray and SLURM ask one GPU per run")
     sw.add_argument("--slurm", action="append", default=[], metavar="KEY=VALUE",
                     help="a submitit parameter for the slurm backend, e.g. --slurm slurm_partition=gpu"
                          " --slurm timeout_min=600 (repeatable)")
@@ -498,7 +500,7 @@ def _cmd_sweep(args: argparse.Namespace, extra: list[str]) -> int:
         key, value = parse_override("--" + text)
         slurm[key] = value
     records = sweep(args.grid, args.out, backend=args.backend, address=args.address, max_parallel=args.max_parallel,
-                    threads=args.threads, slurm=slurm, progress=not args.no_progress)
+                    threads=args.threads, slurm=slurm, device=args.device, progress=not args.no_progress)
     failed = [r for r in records if "error" in r]
     print(f"{len(records) - len(failed)} runs complete" + (f", {len(failed)} failed (started again on a restart)"
                                                            if failed else ""))

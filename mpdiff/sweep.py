@@ -82,6 +82,7 @@ class RunSpec:
     overrides: dict[str, Any]
     eval: EvalSpec
     threads: int
+    device: str = "cpu"  # where the run trains and is evaluated: cpu, cuda or cuda:N
 
 
 def load_grid(path: str | Path) -> Grid:
@@ -132,11 +133,12 @@ def run_dir(out: Path, grid: Grid, task: str, policy: str, preset: str, num_demo
     return out / task / name / f"n{'all' if num_demos is None else num_demos}" / f"seed{seed}"
 
 
-def expand(grid: Grid, out: Path, data: dict[str, Path], threads: int) -> list[RunSpec]:
+def expand(grid: Grid, out: Path, data: dict[str, Path], threads: int, device: str = "cpu") -> list[RunSpec]:
     """Every run of the grid, in a fixed order (task, policy, preset, demonstrations, seed)."""
     axes = itertools.product(grid.tasks, grid.policies, grid.presets, grid.num_demos, grid.seeds)
     return [RunSpec(task=t, policy=p, preset=pr, num_demos=n, seed=s, run_dir=str(run_dir(out, grid, t, p, pr, n, s)),
-                    data=str(data[t]), overrides=dict(grid.overrides), eval=grid.eval, threads=threads)
+                    data=str(data[t]), overrides=dict(grid.overrides), eval=grid.eval, threads=threads,
+                    device=device)
             for t, p, pr, n, s in axes]
 
 
@@ -204,15 +206,17 @@ def run_one(spec: RunSpec) -> dict:
     from mpdiff.eval.evaluate import evaluate
     from mpdiff.eval.rollout import RolloutConfig
     from mpdiff.io import write_json_atomic
-    from mpdiff.runtime import machine_info, set_threads
+    from mpdiff.runtime import machine_info, resolve_device, set_threads
 
     done = Path(spec.run_dir) / "sweep.json"
     if done.exists():
         return json.loads(done.read_text())
     set_threads(spec.threads)
+    device = resolve_device(spec.device)
     start = time.perf_counter()
     status = ensure_trained(Path(spec.run_dir), spec.data, spec.policy, spec.preset, task=spec.task,
-                            num_demos=spec.num_demos, overrides=spec.overrides, seed=spec.seed, progress=False)
+                            num_demos=spec.num_demos, overrides=spec.overrides, seed=spec.seed, device=device,
+                            progress=False)
     trained = time.perf_counter()
     results = {}
     for checkpoint in spec.eval.checkpoints:
@@ -220,7 +224,7 @@ def run_one(spec: RunSpec) -> dict:
         if not path.exists():
             cfg = RolloutConfig(task=spec.task, episodes=spec.eval.episodes, reset_seed=spec.eval.reset_seed,
                                 workers=spec.eval.workers, control_hz=spec.eval.control_hz)
-            evaluate(spec.run_dir, cfg, path, checkpoint=checkpoint, progress=False, force=True,
+            evaluate(spec.run_dir, cfg, path, checkpoint=checkpoint, device=device, progress=False, force=True,
                      latency_calls=spec.eval.latency_calls)
         r = json.loads(path.read_text())
         results[checkpoint] = {"file": str(path.relative_to(spec.run_dir)), "successes": r["successes"],
@@ -228,7 +232,7 @@ def run_one(spec: RunSpec) -> dict:
                                "training_steps": r["training_steps"]}
     record = {"spec": dataclasses.asdict(spec), "results": results, "training": status,
               "train_s": trained - start, "wall_s": time.perf_counter() - start, "host": platform.node(),
-              "machine": machine_info()}
+              "machine": machine_info(device)}
     write_json_atomic(done, record)
     return record
 
@@ -286,7 +290,8 @@ def run_ray(specs: list[RunSpec], address: str | None, max_parallel: int) -> lis
                                     "_system_config": {"worker_niceness": 0}}
         ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False, **local)
     try:
-        remote = ray.remote(num_cpus=specs[0].threads)(run_guarded)
+        gpus = 0 if specs[0].device == "cpu" else 1
+        remote = ray.remote(num_cpus=specs[0].threads, num_gpus=gpus)(run_guarded)
         pending = {remote.remote(s): s for s in specs}
         records = []
         while pending:
@@ -308,7 +313,8 @@ def run_slurm(specs: list[RunSpec], folder: Path, params: dict[str, Any]) -> lis
     except ImportError as e:
         raise InputError("--backend slurm: submitit is not installed; pip install 'mpdiff[slurm]'") from e
     executor = submitit.AutoExecutor(folder=str(folder))
-    executor.update_parameters(cpus_per_task=specs[0].threads, **params)
+    gpus = {} if specs[0].device == "cpu" else {"gpus_per_node": 1}
+    executor.update_parameters(cpus_per_task=specs[0].threads, **gpus, **params)
     jobs = executor.map_array(run_guarded, specs)
     return [_print(job.result()) for job in jobs]
 
@@ -335,7 +341,7 @@ def _check_same_settings(grid: Grid, previous: Path) -> None:
 
 def sweep(grid_path: str | Path, out: str | Path | None = None, *, backend: str = "local", address: str | None = None,
           max_parallel: int | None = None, threads: int | None = None, slurm: dict[str, Any] | None = None,
-          progress: bool = True) -> list[dict]:
+          device: str = "cpu", progress: bool = True) -> list[dict]:
     """Run the grid into `out` (default sweeps/NAME) and return one record per run, in the grid's order (a failed
     run's record carries "error").
 
@@ -343,6 +349,9 @@ def sweep(grid_path: str | Path, out: str | Path | None = None, *, backend: str 
     max_parallel torch threads each, so that parallel runs do not oversubscribe the machine."""
     if backend not in BACKENDS:
         raise InputError(f"--backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
+    from mpdiff.runtime import resolve_device
+
+    device = str(resolve_device(device))  # "auto" -> cpu or cuda; cuda without a GPU fails here, before any run
     grid = load_grid(grid_path)
     out = Path(out or Path("sweeps") / grid.name)
     cores = os.cpu_count() or 1
@@ -354,7 +363,7 @@ def sweep(grid_path: str | Path, out: str | Path | None = None, *, backend: str 
     out.mkdir(parents=True, exist_ok=True)
     write_bytes_atomic(out / "grid.yaml", Path(grid_path).read_bytes())  # what the sweep ran, beside its runs
     data = prepare_data(grid, out, workers=min(max_parallel, 2), progress=progress)
-    specs = expand(grid, out, data, threads)
+    specs = expand(grid, out, data, threads, device)
     todo = [s for s in specs if not (Path(s.run_dir) / "sweep.json").exists()]
     print(f"sweep {grid.name}: {len(specs)} runs, {len(specs) - len(todo)} complete, {len(todo)} to do "
           f"({backend}, {max_parallel} in parallel x {threads} torch threads) -> {out}", flush=True)
