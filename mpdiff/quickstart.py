@@ -94,7 +94,8 @@ def _train(run: Path, data: Path, task: str, policy: str, preset: str, steps: in
 
     dev = resolve_device(device)
     _say(f"2/4 train {policy} ({preset} profile) on {dev} on {data} -> {run}")
-    status = ensure_trained(run, data, policy, preset, task=task, steps=steps, seed=seed, device=dev,
+    # The quickstart evaluates `last`: no closed-loop checkpoint selection while it trains.
+    status = ensure_trained(run, data, policy, preset, task=task, steps=steps, seed=seed, device=dev, select=False,
                             progress=progress)
     if status != "trained":
         print(f"{status}: {run}")

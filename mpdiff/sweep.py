@@ -169,10 +169,11 @@ def prepare_data(grid: Grid, out: Path, workers: int = 1, progress: bool = True)
 
 def ensure_trained(run: Path, data: str | Path, policy: str, preset: str, *, task: str | None = None,
                    num_demos: int | None = None, overrides: dict[str, Any] | None = None, steps: int | None = None,
-                   seed: int = 0, device: Any = "cpu", progress: bool = True) -> str:
+                   seed: int = 0, device: Any = "cpu", select: bool = True, progress: bool = True) -> str:
     """Train `run` to its last step: a new run, a resumed one (from its last checkpoint; a run killed before its
     first checkpoint starts again) or one already complete. Checkpoints are chosen by closed-loop success when the
-    config asks for it (train.eval_every with a task). Returns "trained", "resumed" or "complete"."""
+    config asks for it (train.eval_every with a task) and `select` is true (false: wasted work for a caller that
+    evaluates `last`). Returns "trained", "resumed" or "complete"."""
     import torch
 
     from mpdiff.eval.select import selection_hook
@@ -186,12 +187,13 @@ def ensure_trained(run: Path, data: str | Path, policy: str, preset: str, *, tas
     if not (run / "config.json").exists():
         cfg, demos = resolve_config(str(data), policy, preset, task=task, num_demos=num_demos,
                                     overrides=overrides or {}, steps=steps, seed=seed)
-        train(cfg, run, demos=demos, device=device, eval_hook=selection_hook(cfg), progress=progress)
+        train(cfg, run, demos=demos, device=device, eval_hook=selection_hook(cfg) if select else None,
+              progress=progress)
         return "trained"
     cfg = load_run_config(run)
     if json.loads(state.read_text()).get("step", 0) >= cfg.train.steps:
         return "complete"
-    train(cfg, run, resume=True, device=device, eval_hook=selection_hook(cfg), progress=progress)
+    train(cfg, run, resume=True, device=device, eval_hook=selection_hook(cfg) if select else None, progress=progress)
     return "resumed"
 
 
@@ -285,7 +287,7 @@ def run_ray(specs: list[RunSpec], address: str | None, max_parallel: int) -> lis
     started = not ray.is_initialized()
     if started:
         # A local instance's workers run at nice 0: at Ray's default of 15 they starve beside any busy process
-        # (a pure-Python loop ran 23x slower, `import torch` took 70 s instead of 3, with two jobs on 2 cores).
+        # (a pure-Python loop ran 23x slower, `import torch` took 70 s instead of 5, with two jobs on 2 cores).
         local = {} if address else {"num_cpus": max_parallel * specs[0].threads,
                                     "_system_config": {"worker_niceness": 0}}
         ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False, **local)
