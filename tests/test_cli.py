@@ -21,11 +21,18 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
     (["latency", "--bogus"], "unrecognized arguments: --bogus"),
     (["latency", "--device", "tpu"], "--device"),
 ])
-def test_bad_usage_exits_2_with_one_line(args: list[str], needle: str) -> None:
-    result = run_cli(*args)
-    assert result.returncode == 2
+def test_bad_usage_exits_2_with_one_line(args: list[str], needle: str, capsys) -> None:
+    # in this process (the real process's exit code: test_bad_inputs.py::test_real_process_exits_2_with_one_line)
+    assert main(args) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in lines[0]
+
+
+def test_a_real_process_with_bad_usage_exits_2_with_one_line() -> None:
+    result = run_cli("latency", "--bogus")
+    assert result.returncode == 2 and "Traceback" not in result.stderr
     lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in result.stderr
+    assert len(lines) == 1 and "unrecognized arguments: --bogus" in lines[0], result.stderr
 
 
 def test_usage_errors_name_the_command_once_and_no_internal_names(capsys) -> None:
@@ -56,13 +63,13 @@ def test_no_help_text_cites_a_document_outside_the_repository(capsys) -> None:
         assert max(len(line) for line in text.splitlines()) <= 100, command  # wrapped to the terminal
 
 
-def test_help_explains_every_option() -> None:
-    result = run_cli("latency", "--help")
-    assert result.returncode == 0
+def test_help_explains_every_option(capsys) -> None:
+    assert main(["latency", "--help"]) == 0
+    text = capsys.readouterr().out
     for option in ("--policy", "--preset", "--obs-dim", "--action-dim", "--calls", "--warmup", "--dt-out",
                    "--device", "--threads", "--json"):
-        assert option in result.stdout
-    assert "example:" in result.stdout
+        assert option in text
+    assert "example:" in text
 
 
 def test_latency_writes_a_table_and_json(tmp_path, capsys) -> None:

@@ -4,10 +4,10 @@ the same result, high-rate execution, the report and the quickstart."""
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -178,6 +178,7 @@ def test_a_hanging_worker_times_out_and_is_replaced(run: Path, tmp_path: Path) -
     assert "timed out" in result["failed_episodes"][0]["reason"]
 
 
+@pytest.mark.long
 @shares_run
 def test_eval_cli_videos_and_report_in_a_browser(run: Path, tmp_path: Path) -> None:
     out = tmp_path / "r" / "btm.json"
@@ -216,13 +217,12 @@ def test_eval_cli_videos_and_report_in_a_browser(run: Path, tmp_path: Path) -> N
     assert pixels.shape[:2] == (2000, 1280) and pixels.std() > 0.05  # a page with content, not a blank one
 
 
-def test_quickstart_smoke(tmp_path: Path) -> None:
+@pytest.mark.long
+def test_quickstart_smoke(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     # The README's first command with a tiny budget; `mpdiff quickstart` itself is measured in the notes.
-    code = subprocess.run([sys.executable, "-m", "mpdiff.cli", "quickstart", "--out", str(tmp_path), "--demos", "3",
-                           "--steps", "10", "--preset", "tiny", "--episodes", "2", "--device", "cpu"],
-                          capture_output=True, text=True, timeout=600)
-    assert code.returncode == 0, code.stderr[-2000:]
-    assert "success 0/2" in code.stdout or "success 1/2" in code.stdout or "success 2/2" in code.stdout
+    assert main(["quickstart", "--out", str(tmp_path), "--demos", "3", "--steps", "10", "--preset", "tiny",
+                 "--episodes", "2", "--device", "cpu"]) == 0
+    assert re.search(r"success [012]/2", capsys.readouterr().out)
     assert (tmp_path / "run-btm-mpd" / "report" / "index.html").exists()
 
 

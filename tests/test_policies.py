@@ -38,9 +38,14 @@ def train(policy: mpdiff.policies.base.Policy, steps: int, seed: int = 0) -> lis
 
 # Training steps per variant: the fewest that pass every check below on training seeds 0, 1 and 2 with a margin
 # (this file's `train`, seeds 0-2 in place of 0, 2026-12-17): MPD's 3 Euler steps leave 27-31 % of samples
-# between the modes after 700 steps, hence 1000 (MLP-MPD: 17-20 % at 700); DP-C's median error is 0.21-0.24 after
-# 250 steps and 0.06-0.12 after 400; after their steps here BESO's is 0.05, DP-T's 0.02, MPD's U-Net 0.06-0.07.
-STEPS = {"mpd": 1000, "mpd_mlp": 700, "beso": 600, "dp_t": 500, "dp_c": 400, "mpd_unet": 250}
+# between the modes after 700 steps, hence 1000; DP-C's median error is 0.21-0.24 after 250 steps and 0.06-0.12
+# after 400; after their steps here BESO's is 0.05, DP-T's 0.02, MPD's U-Net 0.06-0.07. The FiLM-MLP MPD, not a
+# paper model and not a preset's default, is not trained here (the suite's time, issue 17): `python
+# benchmarks/toy_bimodal.py mpd --steps 700 --seeds 3 --backbone=mlp --condition_on_init=true` gives nearest-mode
+# errors 0.057, 0.073, 0.061 with 47-54 % of samples going right (2026-12-17); its structural tests below run
+# untrained.
+STEPS = {"mpd": 1000, "mpd_mlp": 0, "beso": 600, "dp_t": 500, "dp_c": 400, "mpd_unet": 250}
+LEARNERS = [name for name in VARIANTS if STEPS[name] > 0]
 
 
 @functools.cache
@@ -50,7 +55,7 @@ def trained(name: str) -> tuple[mpdiff.policies.base.Policy, list[float]]:
     torch.manual_seed(0)
     policy = mpdiff.make_policy(policy_name, obs_dim=2, action_dim=2, preset="tiny",
                                 overrides={"t_obs": 2, **overrides})
-    return policy, train(policy, steps=STEPS[name])
+    return policy, train(policy, steps=STEPS[name]) if STEPS[name] else []
 
 
 def each(names) -> list:
@@ -59,7 +64,8 @@ def each(names) -> list:
     return [pytest.param(name, marks=pytest.mark.xdist_group(f"toy-{name}")) for name in names]
 
 
-@pytest.mark.parametrize("name", each(VARIANTS))
+@pytest.mark.long
+@pytest.mark.parametrize("name", each(LEARNERS))
 def test_learns_both_modes(name: str) -> None:
     policy, losses = trained(name)
     c = policy.config

@@ -117,6 +117,7 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     return grid, runs
 
 
+@pytest.mark.long
 @needs_oa
 @shares_reference
 def test_a_sweep_killed_and_restarted_gives_the_uninterrupted_results(reference, tmp_path: Path) -> None:

@@ -17,6 +17,7 @@ import torch
 from paths import OA, needs_oa
 
 import mpdiff
+from mpdiff.cli import main
 from mpdiff.data.demos import load_demo
 from mpdiff.eval.select import selection_score
 from mpdiff.train import ema_decay, lr_factor, resolve_config, train
@@ -47,12 +48,11 @@ shares_run = pytest.mark.xdist_group("train-run")
 @pytest.fixture(scope="module")
 def run(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("runs") / "oa-mpd"
-    result = subprocess.run([*TRAIN, "--policy", "mpd", "--steps", "200", "--out", str(out)],
-                            capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stderr[-2000:]
+    assert main([*TRAIN[3:], "--policy", "mpd", "--steps", "200", "--out", str(out)]) == 0
     return out
 
 
+@pytest.mark.long
 @shares_run
 @needs_oa
 def test_run_directory_holds_config_metrics_plot_and_checkpoints(run: Path) -> None:
@@ -84,6 +84,7 @@ def test_loaded_agent_acts_in_raw_units_within_the_demonstrations(run: Path) -> 
     assert np.linalg.norm(chunk[0] - window["action"][1]) < 0.05  # metres; the arm moves < 1 cm per step here
 
 
+@pytest.mark.long
 @needs_oa
 def test_sigkill_then_resume_reproduces_the_uninterrupted_losses(tmp_path: Path) -> None:
     args = ["--policy", "mpd", "--steps", "160", "--checkpoint-every", "25", "--train.log_every=7",
@@ -105,14 +106,14 @@ def test_sigkill_then_resume_reproduces_the_uninterrupted_losses(tmp_path: Path)
     resumed = subprocess.run([*TRAIN[:4], "--resume", str(killed), "--no-progress"], capture_output=True,
                              text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
-    result = subprocess.run([*TRAIN, *args, "--out", str(straight)], capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stderr[-2000:]
+    assert main([*TRAIN[3:], *args, "--out", str(straight)]) == 0  # in this process: one start-up less
     a = [(r["step"], r["loss"]) for r in records(straight, "train")]
     b = [(r["step"], r["loss"]) for r in records(killed, "train")]
     assert a == b  # bit for bit: same batches, noise, dropout and optimiser state
     assert [r["loss"] for r in records(straight, "val")] == [r["loss"] for r in records(killed, "val")]
 
 
+@pytest.mark.long
 @needs_oa
 def test_two_process_data_parallel_training(tmp_path: Path) -> None:
     out = tmp_path / "ddp"
@@ -159,19 +160,19 @@ def test_the_selection_score_needs_success_and_modes() -> None:
     assert score(12, 48, None) == 0.25  # no modes (BTM, RT): the success rate
 
 
+@pytest.mark.long
 @needs_oa
-def test_train_with_a_task_selects_by_closed_loop_success(tmp_path: Path) -> None:
+def test_train_with_a_task_selects_by_closed_loop_success(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     out = tmp_path / "run"
-    result = subprocess.run([*TRAIN, "--policy", "mpd", "--steps", "100", "--train.eval_every=100",
-                             "--train.eval_episodes=2", "--out", str(out)], capture_output=True, text=True,
-                            timeout=600)
-    assert result.returncode == 0, result.stderr[-2000:]
+    assert main([*TRAIN[3:], "--policy", "mpd", "--steps", "100", "--train.eval_every=100",
+                 "--train.eval_episodes=2", "--out", str(out)]) == 0
+    stdout = capsys.readouterr().out
     (ev,) = records(out, "eval")
     assert ev["step"] == 100 and ev["episodes"] == 2 and ev["successes"] in (0, 1, 2)
     assert ev["score"] == pytest.approx(ev["successes"] / 2 * min(1, ev["mode_entropy"] / 0.7)
                                         + 1e-3 * ev["mode_entropy"])
     assert 0 <= ev["mode_entropy"] <= 1 and ev["wall_s"] > 0
-    assert f"best = step 100, {ev['successes']}/2 successes, mode entropy {ev['mode_entropy']:.2f}" in result.stdout
+    assert f"best = step 100, {ev['successes']}/2 successes, mode entropy {ev['mode_entropy']:.2f}" in stdout
     assert json.loads((out / "checkpoints" / "best" / "state.json").read_text())["best"]["step"] == 100
 
 
