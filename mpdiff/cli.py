@@ -229,13 +229,18 @@ def _add_eval_demos(sub: argparse._SubParsersAction) -> None:
 
 def _add_report(sub: argparse._SubParsersAction) -> None:
     rep = sub.add_parser(
-        "report", formatter_class=_Formatter, help="HTML report with figures of a run or a folder of runs",
-        description="Write DIR/report/index.html and its PNGs: the results table, motion metrics relative to the"
-                    " demonstrations (log scale), tool-tip paths of rollouts over the demonstrations, success over"
-                    " the marker-target distance threshold (BTM), modes (OA), loss curves and rollout videos. DIR is"
-                    " a run directory (with eval results from mpdiff eval) or a folder of run directories.",
-        epilog="example:\n  mpdiff report runs/btm-mpd")
-    rep.add_argument("dir", metavar="RUN_OR_SWEEP_DIR", help="a run directory or a folder of them")
+        "report", formatter_class=_Formatter, help="HTML report of a run, a folder of runs, a sweep or a bench",
+        description="Write DIR/report/index.html and its PNGs. For a run directory (with eval results from mpdiff"
+                    " eval) or a folder of them: the results table, motion metrics relative to the demonstrations"
+                    " (log scale), tool-tip paths of rollouts over the demonstrations, success over the"
+                    " marker-target distance threshold (BTM), modes (OA), loss curves and rollout videos. For a"
+                    " sweep or bench folder (runs with sweep.json): Table I (success per task and policy, mean and"
+                    " std over seeds, best bold, second underlined, 95 % intervals, for the best and the last"
+                    " checkpoint), motion metrics per policy, success over the number of demonstrations and latency,"
+                    " also as CSV and Markdown files.",
+        epilog="examples:\n  mpdiff report runs/btm-mpd\n  mpdiff report sweeps/small\n"
+               "  mpdiff report bench/cpu --out docs/results/cpu")
+    rep.add_argument("dir", metavar="RUN_OR_SWEEP_DIR", help="a run directory, a folder of them, a sweep or a bench")
     rep.add_argument("--out", default=None, metavar="DIR", help="report folder (default: DIR/report)")
 
 
@@ -290,21 +295,56 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
                "  mpdiff sweep small.yaml --backend ray --address auto      # join a running Ray cluster")
     sw.add_argument("grid", metavar="GRID.yaml", help="the grid file")
     sw.add_argument("--out", default=None, metavar="DIR", help="the sweep's folder (default: sweeps/NAME)")
-    sw.add_argument("--backend", default="local", choices=("local", "ray", "slurm"),
+    _add_backend(sw)
+
+
+def _add_backend(parser: argparse.ArgumentParser) -> None:
+    """The options of `sweep` and `bench` that say where and how the runs go."""
+    parser.add_argument("--backend", default="local", choices=("local", "ray", "slurm"),
                     help="local: a process pool on this machine; ray: one Ray task per run (a local instance, or"
                          " --address); slurm: one array job per run through submitit")
-    sw.add_argument("--address", default=None, metavar="ADDR", help="Ray cluster to join (ray backend)")
-    sw.add_argument("--max-parallel", type=_positive_int, default=None, metavar="K",
+    parser.add_argument("--address", default=None, metavar="ADDR", help="Ray cluster to join (ray backend)")
+    parser.add_argument("--max-parallel", type=_positive_int, default=None, metavar="K",
                     help="runs at the same time (default: one per core)")
-    sw.add_argument("--threads", type=_positive_int, default=None, metavar="N",
+    parser.add_argument("--threads", type=_positive_int, default=None, metavar="N",
                     help="torch threads per run (default: cores // K, so that parallel runs do not oversubscribe"
                          " the cores)")
-    sw.add_argument("--device", default="cpu", metavar="DEV",
+    parser.add_argument("--device", default="cpu", metavar="DEV",
                     help="cpu, cuda or cuda:N for every run; with cuda, Ray and SLURM ask one GPU per run")
-    sw.add_argument("--slurm", action="append", default=[], metavar="KEY=VALUE",
+    parser.add_argument("--slurm", action="append", default=[], metavar="KEY=VALUE",
                     help="a submitit parameter for the slurm backend, e.g. --slurm slurm_partition=gpu"
                          " --slurm timeout_min=600 (repeatable)")
-    sw.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    from mpdiff.bench import DATA_EFFICIENCY_DEMOS, PAPER_TASKS, PROFILES
+
+    be = sub.add_parser(
+        "bench", formatter_class=_Formatter, help="the paper's experiments: Table I, data efficiency, latency",
+        description="The paper's protocol as two sweeps and their report in OUT (default bench/PROFILE): every task"
+                    " and policy on the paper's number of demonstrations (GLT 90, RT 200, BTM 150, LL 135, OA its"
+                    f" 74) and BTM and RT at {', '.join(map(str, DATA_EFFICIENCY_DEMOS))} demonstrations. Each run"
+                    " chooses its best checkpoint by closed-loop success during training and is evaluated on 100"
+                    " episodes on reset seeds that training and selection never saw, for the best and the last"
+                    " checkpoint, with its batch-1 latency. Restartable at any moment; run it again with more"
+                    " --seeds or --policies to add runs to the same folder.",
+        epilog="examples:\n  mpdiff bench --profile cpu --seeds 1 --data oa=../shared/data/obstacle_avoidance\n"
+               "  mpdiff bench --profile cpu --policies mpd dp_c --seeds 3     # more seeds for two policies\n"
+               "  mpdiff bench --profile paper --backend ray --device cuda      # one GPU per run on a Ray cluster\n"
+               "  mpdiff report bench/cpu                                      # the report again")
+    be.add_argument("--profile", default="cpu", choices=tuple(PROFILES),
+                    help="cpu: 5000 training steps (OA 20000), sized for 2 cores; paper: the authors' sizes, for GPUs")
+    be.add_argument("--tasks", nargs="+", default=list(PAPER_TASKS), metavar="TASK",
+                    help=f"tasks (default: {' '.join(PAPER_TASKS)})")
+    be.add_argument("--policies", nargs="+", default=None, metavar="POLICY", help="policies (default: all four)")
+    be.add_argument("--seeds", type=_positive_int, default=3, metavar="K", help="training seeds 0 .. K-1")
+    be.add_argument("--data", action="append", default=[], metavar="TASK=DIR",
+                    help="demonstrations of a task without a scripted demonstrator (oa; default $MPDIFF_OA_DATA)")
+    be.add_argument("--data-efficiency", nargs="*", default=["btm", "rt"], metavar="TASK",
+                    help="tasks of the data-efficiency sweep (default: btm rt; none: skip it)")
+    be.add_argument("--out", default=None, metavar="DIR", help="the bench's folder (default: bench/PROFILE)")
+    _add_backend(be)
 
 
 def _version() -> str:
@@ -337,6 +377,7 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_report(sub)
     _add_quickstart(sub)
     _add_sweep(sub)
+    _add_bench(sub)
     return parser
 
 
@@ -480,31 +521,59 @@ def _cmd_eval_demos(args: argparse.Namespace, extra: list[str]) -> int:
 
 def _cmd_report(args: argparse.Namespace, extra: list[str]) -> int:
     from mpdiff.eval.report import write_report
+    from mpdiff.eval.sweep_report import is_sweep, write_sweep_report
 
     if extra:
         raise InputError(f"unrecognized arguments: {' '.join(extra)}")
-    print(f"report -> {write_report(Path(args.dir), Path(args.out) if args.out else None)}")
+    root, out = Path(args.dir), Path(args.out) if args.out else None
+    page = write_sweep_report(root, out) if root.is_dir() and is_sweep(root) else write_report(root, out)
+    print(f"report -> {page}")
     return 0
 
 
 def _cmd_sweep(args: argparse.Namespace, extra: list[str]) -> int:
-    from mpdiff.config import parse_override
     from mpdiff.sweep import sweep
 
     if extra:
         raise InputError(f"unrecognized arguments: {' '.join(extra)}")
-    slurm = {}
-    for text in args.slurm:
-        if "=" not in text:
-            raise InputError(f"--slurm: expected KEY=VALUE, got {text!r}")
-        key, value = parse_override("--" + text)
-        slurm[key] = value
+    slurm = _slurm_params(args.slurm)
     records = sweep(args.grid, args.out, backend=args.backend, address=args.address, max_parallel=args.max_parallel,
                     threads=args.threads, slurm=slurm, device=args.device, progress=not args.no_progress)
     failed = [r for r in records if "error" in r]
     print(f"{len(records) - len(failed)} runs complete" + (f", {len(failed)} failed (started again on a restart)"
                                                            if failed else ""))
     return 1 if failed else 0
+
+
+def _slurm_params(texts: list[str]) -> dict:
+    from mpdiff.config import parse_override
+
+    slurm = {}
+    for text in texts:
+        if "=" not in text:
+            raise InputError(f"--slurm: expected KEY=VALUE, got {text!r}")
+        key, value = parse_override("--" + text)
+        slurm[key] = value
+    return slurm
+
+
+def _cmd_bench(args: argparse.Namespace, extra: list[str]) -> int:
+    from mpdiff.bench import bench
+
+    if extra:
+        raise InputError(f"unrecognized arguments: {' '.join(extra)}")
+    data = {}
+    for text in args.data:
+        task, sep, folder = text.partition("=")
+        if not sep or not task or not folder:
+            raise InputError(f"--data: expected TASK=DIR, got {text!r}")
+        data[task] = folder
+    page = bench(args.out or Path("bench") / args.profile, args.profile, tasks=args.tasks, policies=args.policies,
+                 seeds=args.seeds, data=data, data_efficiency=args.data_efficiency, backend=args.backend,
+                 address=args.address, max_parallel=args.max_parallel, threads=args.threads, device=args.device,
+                 slurm=_slurm_params(args.slurm), progress=not args.no_progress)
+    print(f"report -> {page}")
+    return 0
 
 
 def _cmd_quickstart(args: argparse.Namespace, extra: list[str]) -> int:
@@ -520,7 +589,7 @@ def _cmd_quickstart(args: argparse.Namespace, extra: list[str]) -> int:
 
 COMMANDS = {"latency": _cmd_latency, "train": _cmd_train, "info": _cmd_info, "demos": _cmd_demos,
             "eval": _cmd_eval, "eval-demos": _cmd_eval_demos, "report": _cmd_report, "quickstart": _cmd_quickstart,
-            "sweep": _cmd_sweep}
+            "sweep": _cmd_sweep, "bench": _cmd_bench}
 
 
 def main(argv: list[str] | None = None) -> int:

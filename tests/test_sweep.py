@@ -1,8 +1,10 @@
 """`mpdiff sweep`: grid files, run directories, and a small grid through the local and the Ray backend, killed
 in the middle and restarted."""
 
+import csv
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -175,3 +177,23 @@ def test_missing_backends_say_what_to_install(tmp_path: Path, capsys, monkeypatc
     monkeypatch.setitem(sys.modules, "ray", None)
     assert main(["sweep", str(grid), "--out", str(tmp_path / "out"), "--backend", "ray"]) == 2
     assert "pip install 'mpdiff[ray]'" in capsys.readouterr().err
+
+
+@needs_oa
+@shares_reference
+def test_the_report_of_a_sweep_gives_its_runs_results(reference, tmp_path: Path) -> None:
+    grid, expected = reference
+    root = grid.parent / "uninterrupted"
+    assert main(["report", str(root), "--out", str(tmp_path / "report")]) == 0
+    rows = {(r["task"], r["policy"]): r for r in csv.DictReader((tmp_path / "report" / "table1_last.csv").open())}
+    assert set(rows) == {("oa", "mpd"), ("oa", "dp_t")}
+    for (_, policy), row in rows.items():
+        runs = {k: v for k, v in expected.items() if k.startswith(f"oa/{policy}/")}
+        assert int(row["seeds"]) == 2 and int(row["episodes"]) == 2
+        assert int(row["successes"]) == sum(result["successes"] for result, _ in runs.values())
+        assert sorted(row["runs"].split()) == sorted(runs)
+    page = (tmp_path / "report" / "index.html").read_text()
+    assert "Table I" in page and "5000 to 5000" in page  # the evaluation's reset seeds, named
+    for link in re.findall(r"href='([^']+)/'", page):  # every number links to an existing run directory
+        assert (tmp_path / "report" / link / "sweep.json").exists(), link
+    assert (tmp_path / "report" / "latency.csv").exists() and (tmp_path / "report" / "motion_oa.png").exists()
