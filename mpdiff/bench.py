@@ -34,28 +34,37 @@ class BenchProfile:
     eval_episodes: int  # episodes per selection evaluation
     episodes: int = 100  # final evaluation episodes per checkpoint
     latency_calls: int = 200
+    steps: int | None = None  # training steps; None: the profile's (per task)
+    record: int | None = None  # demonstrations recorded per scripted task; None: the paper's number
+    data_demos: tuple[int, ...] = DATA_EFFICIENCY_DEMOS
 
 
 # cpu: 5000 training steps (OA 20000), so selection every 1000 steps; paper: 50000 steps, every 5000 on 100
-# episodes, as the paper evaluates every 100 of its 3000 epochs on 100 episodes.
+# episodes, as the paper evaluates every 100 of its 3000 epochs on 100 episodes; tiny: a smoke test of the
+# pipeline in well under a minute per run, whose numbers mean nothing.
 PROFILES = {"cpu": BenchProfile(eval_every=1000, eval_episodes=48),
-            "paper": BenchProfile(eval_every=5000, eval_episodes=100)}
+            "paper": BenchProfile(eval_every=5000, eval_episodes=100),
+            "tiny": BenchProfile(eval_every=10, eval_episodes=1, episodes=1, latency_calls=2, steps=20, record=3,
+                                 data_demos=(2, 3))}
 
 
 def grids(profile: str, tasks: list[str], policies: list[str], seeds: int, data: dict[str, str],
           data_efficiency: list[str]) -> dict[str, dict]:
     """The bench's grid files as mappings: "table" and, when `data_efficiency` names tasks, "data_efficiency"."""
     p = PROFILES[profile]
-    common = {"policies": list(policies), "seeds": list(range(seeds)), "preset": profile,
-              "overrides": {"train.eval_every": p.eval_every, "train.eval_episodes": p.eval_episodes},
+    overrides = {"train.eval_every": p.eval_every, "train.eval_episodes": p.eval_episodes}
+    if p.steps is not None:
+        overrides |= {"train.steps": p.steps, "train.checkpoint_every": p.eval_every, "train.val_every": p.eval_every}
+    common = {"policies": list(policies), "seeds": list(range(seeds)), "preset": profile, "overrides": overrides,
               "eval": {"episodes": p.episodes, "checkpoints": ["best", "last"], "latency_calls": p.latency_calls}}
     table = {"name": f"bench-{profile}-table", "tasks": list(tasks), "num_demos": [None],
-             "data": {t: d for t, d in data.items() if t in tasks}, **common}
+             "data": {t: d for t, d in data.items() if t in tasks},
+             "record": {t: p.record for t in tasks if t not in data and p.record}, **common}
     out = {"table": table}
     if data_efficiency:
         out["data_efficiency"] = {"name": f"bench-{profile}-data-efficiency", "tasks": list(data_efficiency),
-                                  "num_demos": list(DATA_EFFICIENCY_DEMOS),
-                                  "record": {t: max(DATA_EFFICIENCY_DEMOS) for t in data_efficiency if t not in data},
+                                  "num_demos": list(p.data_demos),
+                                  "record": {t: max(p.data_demos) for t in data_efficiency if t not in data},
                                   "data": {t: d for t, d in data.items() if t in data_efficiency}, **common}
     return out
 

@@ -334,7 +334,8 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
                "  mpdiff bench --profile paper --backend ray --device cuda      # one GPU per run on a Ray cluster\n"
                "  mpdiff report bench/cpu                                      # the report again")
     be.add_argument("--profile", default="cpu", choices=tuple(PROFILES),
-                    help="cpu: 5000 training steps (OA 20000), sized for 2 cores; paper: the authors' sizes, for GPUs")
+                    help="cpu: 5000 training steps (OA 20000), sized for 2 cores; paper: the authors' sizes, for"
+                         " GPUs; tiny: a smoke test of the pipeline (3 demonstrations, 20 steps, 1 episode)")
     be.add_argument("--tasks", nargs="+", default=list(PAPER_TASKS), metavar="TASK",
                     help=f"tasks (default: {' '.join(PAPER_TASKS)})")
     be.add_argument("--policies", nargs="+", default=None, metavar="POLICY", help="policies (default: all four)")
