@@ -1,0 +1,72 @@
+"""The image encoder (ResNet-18 with GroupNorm, spatial soft-argmax keypoints) and the image preprocessing."""
+
+import numpy as np
+import pytest
+import torch
+
+from mpdiff.data.images import ImageConfig, center_crop, random_crop, resize, to_tensor
+from mpdiff.nets.resnet import FrameTokens, ImageEncoder, ResNet18Trunk, SpatialSoftmax, StackedFrames
+
+
+def test_the_trunk_is_resnet18_with_group_norm_and_no_batch_norm() -> None:
+    trunk = ResNet18Trunk()
+    # torchvision's resnet18 has 11,689,512 parameters, 513,000 of them in its 1000-way classifier; GroupNorm has
+    # the same affine parameters as the BatchNorm it replaces
+    assert sum(p.numel() for p in trunk.parameters()) == 11_689_512 - 513_000
+    encoder = ImageEncoder()
+    assert not any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in encoder.modules())
+    norms = [m for m in encoder.modules() if isinstance(m, torch.nn.GroupNorm)]
+    assert norms and all(m.num_groups == m.num_channels // 16 for m in norms)
+    assert trunk(torch.zeros(2, 3, 84, 84)).shape == (2, 512, 3, 3)
+    assert trunk(torch.zeros(1, 3, 224, 224)).shape == (1, 512, 7, 7)
+    assert encoder(torch.rand(2, 3, 84, 84)).shape == (2, 128)
+
+
+def test_spatial_softmax_finds_a_single_peak_and_follows_a_flip() -> None:
+    features = torch.full((1, 2, 5, 9), -1e4)
+    features[0, 0, 1, 6] = 0.0  # row 1 of 5, column 6 of 9
+    features[0, 1, 4, 0] = 0.0
+    points = SpatialSoftmax()(features)
+    assert points.shape == (1, 2, 2)
+    torch.testing.assert_close(points[0, 0], torch.tensor([-1 + 2 * 6 / 8, -1 + 2 * 1 / 4]))  # (x along W, y)
+    torch.testing.assert_close(points[0, 1], torch.tensor([-1.0, 1.0]))
+    smooth = torch.randn(3, 4, 6, 7)
+    flipped = SpatialSoftmax()(smooth.flip(-1))
+    torch.testing.assert_close(flipped[..., 0], -SpatialSoftmax()(smooth)[..., 0])
+    torch.testing.assert_close(flipped[..., 1], SpatialSoftmax()(smooth)[..., 1])
+
+
+def test_frame_tokens_and_stacked_frames_shapes() -> None:
+    obs = torch.randn(2, 3, 5)
+    images = {"rgb": torch.rand(2, 3, 3, 64, 64), "wrist": torch.rand(2, 3, 3, 64, 64)}  # 2 x 2 maps
+    tokens = FrameTokens(5, 3, ("rgb", "wrist"), features=16)
+    assert tokens(obs, images).shape == (2, 3, 5 + 2 * 16) == (2, 3, tokens.out_dim)
+    torch.testing.assert_close(tokens(obs, images)[..., :5], obs)  # the state passes through
+    # each step on its own: changing step 0's frame leaves the other steps' tokens as they were
+    other = {k: v.clone() for k, v in images.items()}
+    other["rgb"][:, 0] = 0.0
+    diff = (tokens(obs, other) - tokens(obs, images)).abs().amax(dim=(0, 2))
+    assert diff[0] > 0 and diff[1:].max() == 0
+    stacked = StackedFrames(5, 3, ("rgb",), features=16)
+    assert stacked.nets["rgb"].trunk.stem[0].in_channels == 9  # 3 frames x 3 channels
+    assert stacked(obs, images).shape == (2, 15 + 16) == (2, stacked.out_dim)
+
+
+def test_preprocessing_scales_resizes_and_crops() -> None:
+    frames = np.random.default_rng(0).integers(0, 256, (2, 4, 10, 12, 3), dtype=np.uint8)
+    x = to_tensor(frames)
+    assert x.shape == (2, 4, 3, 10, 12) and x.dtype == torch.float32
+    torch.testing.assert_close(x[1, 2, 0], torch.from_numpy(frames[1, 2, ..., 0]).float() / 255)
+    with pytest.raises(ValueError, match="uint8 RGB"):
+        to_tensor(frames.astype(np.float32))
+    assert resize(x, (6, 8)).shape == (2, 4, 3, 6, 8)
+    constant = torch.full((1, 3, 20, 20), 0.25)
+    torch.testing.assert_close(resize(constant, (7, 7)), torch.full((1, 3, 7, 7), 0.25))
+    crops = random_crop(x, (8, 9), torch.Generator().manual_seed(0))
+    assert crops.shape == (2, 4, 3, 8, 9)
+    for b in range(2):  # the same window of every frame of a sample
+        hits = [(t, s) for t in range(3) for s in range(4) if torch.equal(crops[b], x[b, ..., t:t + 8, s:s + 9])]
+        assert len(hits) == 1
+    torch.testing.assert_close(center_crop(x, (8, 10)), x[..., 1:9, 1:11])
+    with pytest.raises(ValueError, match="fit inside"):
+        ImageConfig(resize=(84, 84), crop=(96, 96))
