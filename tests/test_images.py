@@ -19,6 +19,7 @@ def test_the_trunk_is_resnet18_with_group_norm_and_no_batch_norm() -> None:
     assert norms and all(m.num_groups == m.num_channels // 16 for m in norms)
     assert trunk(torch.zeros(2, 3, 84, 84)).shape == (2, 512, 3, 3)
     assert trunk(torch.zeros(1, 3, 224, 224)).shape == (1, 512, 7, 7)
+    assert ResNet18Trunk(width=16)(torch.zeros(1, 3, 64, 64)).shape == (1, 128, 2, 2)
     assert encoder(torch.rand(2, 3, 84, 84)).shape == (2, 128)
 
 
@@ -39,7 +40,7 @@ def test_spatial_softmax_finds_a_single_peak_and_follows_a_flip() -> None:
 def test_frame_tokens_and_stacked_frames_shapes() -> None:
     obs = torch.randn(2, 3, 5)
     images = {"rgb": torch.rand(2, 3, 3, 64, 64), "wrist": torch.rand(2, 3, 3, 64, 64)}  # 2 x 2 maps
-    tokens = FrameTokens(5, 3, ("rgb", "wrist"), features=16)
+    tokens = FrameTokens(5, 3, ("rgb", "wrist"), features=16, width=16)
     assert tokens(obs, images).shape == (2, 3, 5 + 2 * 16) == (2, 3, tokens.out_dim)
     torch.testing.assert_close(tokens(obs, images)[..., :5], obs)  # the state passes through
     # each step on its own: changing step 0's frame leaves the other steps' tokens as they were
@@ -47,7 +48,7 @@ def test_frame_tokens_and_stacked_frames_shapes() -> None:
     other["rgb"][:, 0] = 0.0
     diff = (tokens(obs, other) - tokens(obs, images)).abs().amax(dim=(0, 2))
     assert diff[0] > 0 and diff[1:].max() == 0
-    stacked = StackedFrames(5, 3, ("rgb",), features=16)
+    stacked = StackedFrames(5, 3, ("rgb",), features=16, width=16)
     assert stacked.nets["rgb"].trunk.stem[0].in_channels == 9  # 3 frames x 3 channels
     assert stacked(obs, images).shape == (2, 15 + 16) == (2, stacked.out_dim)
 
@@ -70,3 +71,29 @@ def test_preprocessing_scales_resizes_and_crops() -> None:
     torch.testing.assert_close(center_crop(x, (8, 10)), x[..., 1:9, 1:11])
     with pytest.raises(ValueError, match="fit inside"):
         ImageConfig(resize=(84, 84), crop=(96, 96))
+
+
+@pytest.mark.parametrize("name", ["mpd", "beso", "dp_t", "dp_c"])
+def test_every_policy_trains_and_predicts_on_frames_and_state(name: str) -> None:
+    import mpdiff
+
+    images = {"keys": ("rgb",), "resize": (72, 72), "crop": (64, 64), "features": 16, "width": 16}
+    policy = mpdiff.make_policy(name, obs_dim=2, action_dim=2, preset="tiny", overrides={"images": images})
+    c = policy.config
+    g = torch.Generator().manual_seed(0)
+    frames = torch.randint(0, 256, (4, c.t_obs, 3, 72, 72), dtype=torch.uint8, generator=g)
+    batch = {"obs": torch.randn(4, c.t_obs, 2, generator=g), "action": torch.randn(4, c.window, 2, generator=g),
+             "init_pos": torch.zeros(4, 2), "init_vel": torch.zeros(4, 2), "images": {"rgb": frames}}
+    loss = policy.compute_loss(batch, generator=torch.Generator().manual_seed(1))
+    loss.backward()
+    trunk = policy.encoder.nets["rgb"].trunk
+    assert trunk.stem[0].weight.grad.abs().sum() > 0  # the camera's network learns with the policy
+    args = batch["obs"], batch["init_pos"], batch["init_vel"]
+    a = policy.predict(*args, images={"rgb": frames}, generator=torch.Generator().manual_seed(2))
+    assert a.shape == (4, c.t_pred, 2)
+    b = policy.predict(*args, images={"rgb": frames.float() / 255}, generator=torch.Generator().manual_seed(2))
+    torch.testing.assert_close(a, b)  # uint8 and [0, 1] floats are the same frames
+    with pytest.raises(ValueError, match="missing camera"):
+        policy.predict(*args)
+    with pytest.raises(ValueError, match=r"images\['rgb'\] must have shape \(B, t_obs=\d, 3, H=72, W=72\)"):
+        policy.predict(*args, images={"rgb": frames[..., :64, :64]})

@@ -22,6 +22,7 @@ class ImageConfig:
     crop: tuple[int, int] = (224, 224)  # (H, W) of the crop the network sees
     keypoints: int = 32  # spatial-softmax keypoints per camera
     features: int = 128  # features per camera and step
+    width: int = 64  # the ResNet-18 stem's channels (64: ResNet-18; a narrower trunk for tests and small CPUs)
 
     def __post_init__(self) -> None:
         if any(c > r for c, r in zip(self.crop, self.resize, strict=True)) or min(self.crop) < 1:

@@ -1,9 +1,21 @@
-"""Observation encoders for low-dimensional state (reference-mpd.md §5): one token per observation step, or the
-whole history flattened into one vector. Image encoders plug into the same slot."""
+"""Observation encoders (reference-mpd.md §5): one token per observation step (the transformer policies), or the
+whole history flattened into one vector (DP-C). With image keys the frames join the state: nets/resnet.py."""
 
 from __future__ import annotations
 
 from torch import Tensor, nn
+
+from mpdiff.data.images import ImageConfig
+
+
+def make_encoder(layout: str, obs_dim: int, t_obs: int, images: ImageConfig) -> nn.Module:
+    """layout "tokens" (B, t_obs, F) or "flat" (B, F); with `images.keys` the ResNet-18 encoders of those keys."""
+    if images.keys:
+        from mpdiff.nets.resnet import FrameTokens, StackedFrames
+
+        kind = FrameTokens if layout == "tokens" else StackedFrames
+        return kind(obs_dim, t_obs, images.keys, images.keypoints, images.features, images.width)
+    return (StateTokens if layout == "tokens" else FlattenHistory)(obs_dim, t_obs)
 
 
 class StateTokens(nn.Module):
@@ -13,7 +25,7 @@ class StateTokens(nn.Module):
         super().__init__()
         self.obs_dim, self.t_obs, self.out_dim = obs_dim, t_obs, obs_dim
 
-    def forward(self, obs: Tensor) -> Tensor:
+    def forward(self, obs: Tensor, images: dict[str, Tensor] | None = None) -> Tensor:
         return obs
 
 
@@ -24,5 +36,5 @@ class FlattenHistory(nn.Module):
         super().__init__()
         self.obs_dim, self.t_obs, self.out_dim = obs_dim, t_obs, t_obs * obs_dim
 
-    def forward(self, obs: Tensor) -> Tensor:
+    def forward(self, obs: Tensor, images: dict[str, Tensor] | None = None) -> Tensor:
         return obs.flatten(1)

@@ -39,18 +39,22 @@ class BasicBlock(nn.Module):
 
 
 class ResNet18Trunk(nn.Module):
-    """ResNet-18 without its pooling and classifier: (N, C, H, W) -> (N, 512, ceil(H / 32), ceil(W / 32))."""
+    """ResNet-18 without its pooling and classifier: (N, C, H, W) -> (N, 8 width, ceil(H / 32), ceil(W / 32)).
+    `width` is the stem's channels, 64 in ResNet-18; the stages have width, 2, 4 and 8 width (a multiple of 16,
+    for GroupNorm's channels / 16 groups)."""
 
-    def __init__(self, in_channels: int = 3) -> None:
+    def __init__(self, in_channels: int = 3, width: int = 64) -> None:
         super().__init__()
-        self.stem = nn.Sequential(nn.Conv2d(in_channels, 64, 7, 2, 3, bias=False), group_norm(64), nn.ReLU(),
+        if width < 16 or width % 16:
+            raise ValueError(f"width must be a positive multiple of 16, got {width}")
+        self.stem = nn.Sequential(nn.Conv2d(in_channels, width, 7, 2, 3, bias=False), group_norm(width), nn.ReLU(),
                                   nn.MaxPool2d(3, 2, 1))
-        layers, c_in = [], 64
-        for c_out, stride in ((64, 1), (128, 2), (256, 2), (512, 2)):
+        layers, c_in = [], width
+        for c_out, stride in ((width, 1), (2 * width, 2), (4 * width, 2), (8 * width, 2)):
             layers += [BasicBlock(c_in, c_out, stride), BasicBlock(c_out, c_out, 1)]
             c_in = c_out
         self.layers = nn.Sequential(*layers)
-        self.out_channels = 512
+        self.out_channels = 8 * width
         for m in self.modules():  # torchvision's initialisation
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
@@ -78,9 +82,9 @@ class SpatialSoftmax(nn.Module):
 class ImageEncoder(nn.Module):
     """One camera's network: frames (N, C, H, W) in [0, 1] -> (N, features)."""
 
-    def __init__(self, in_channels: int = 3, keypoints: int = 32, features: int = 128) -> None:
+    def __init__(self, in_channels: int = 3, keypoints: int = 32, features: int = 128, width: int = 64) -> None:
         super().__init__()
-        self.trunk = ResNet18Trunk(in_channels)
+        self.trunk = ResNet18Trunk(in_channels, width)
         self.keypoints = nn.Conv2d(self.trunk.out_channels, keypoints, 1)
         self.softmax = SpatialSoftmax()
         self.out = nn.Linear(2 * keypoints, features)
@@ -96,10 +100,10 @@ class FrameTokens(nn.Module):
     -> (B, t_obs, O + cameras * features)."""
 
     def __init__(self, obs_dim: int, t_obs: int, image_keys: tuple[str, ...], keypoints: int = 32,
-                 features: int = 128) -> None:
+                 features: int = 128, width: int = 64) -> None:
         super().__init__()
         self.image_keys = tuple(image_keys)
-        self.nets = nn.ModuleDict({k: ImageEncoder(3, keypoints, features) for k in self.image_keys})
+        self.nets = nn.ModuleDict({k: ImageEncoder(3, keypoints, features, width) for k in self.image_keys})
         self.obs_dim, self.t_obs = obs_dim, t_obs
         self.out_dim = obs_dim + len(self.image_keys) * features
 
@@ -115,10 +119,11 @@ class StackedFrames(nn.Module):
     (B, t_obs, O) -> (B, t_obs O + cameras * features)."""
 
     def __init__(self, obs_dim: int, t_obs: int, image_keys: tuple[str, ...], keypoints: int = 32,
-                 features: int = 128) -> None:
+                 features: int = 128, width: int = 64) -> None:
         super().__init__()
         self.image_keys = tuple(image_keys)
-        self.nets = nn.ModuleDict({k: ImageEncoder(3 * t_obs, keypoints, features) for k in self.image_keys})
+        self.nets = nn.ModuleDict({k: ImageEncoder(3 * t_obs, keypoints, features, width)
+                                   for k in self.image_keys})
         self.obs_dim, self.t_obs = obs_dim, t_obs
         self.out_dim = t_obs * obs_dim + len(self.image_keys) * features
 

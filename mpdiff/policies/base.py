@@ -8,6 +8,9 @@ t_obs + t_pred - 1 steps (reference-mpd.md §3.4):
                                         targets a_t .. a_{t + t_pred - 1}; predict-past policies use all of them
     init_pos  (B, D)                    the previous commanded action a_{t-1} (MPD's initial position)
     init_vel  (B, D)                    its backward finite-difference velocity, units per second
+    images    {key: (B, t_obs, 3, H, W)} with `config.images.keys` only: the frames at the observation steps,
+                                        uint8 or float in [0, 1], at the size images.resize; the policy crops them
+                                        (randomly in training, one crop per window; centred otherwise)
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import torch
 from torch import Tensor, nn
 
 from mpdiff.checks import check_tensor
+from mpdiff.data.images import ImageConfig, center_crop, random_crop
 from mpdiff.nets.groups import decay_groups
 
 BATCH_KEYS = ("obs", "action", "init_pos", "init_vel")
@@ -62,10 +66,12 @@ class PolicyConfig:
     dt: float = 0.1  # control period, s
     predict_past: bool = False  # also denoise the t_obs - 1 past actions (the baselines)
     optim: OptimConfig = field(default_factory=OptimConfig)
+    images: ImageConfig = field(default_factory=ImageConfig)  # cameras; none: state only
 
     def __post_init__(self) -> None:
-        if self.obs_dim < 1 or self.action_dim < 1:
-            raise ValueError(f"obs_dim and action_dim must be >= 1, got {self.obs_dim} and {self.action_dim}")
+        if self.obs_dim < (0 if self.images.keys else 1) or self.action_dim < 1:
+            raise ValueError(f"obs_dim and action_dim must be >= 1 (obs_dim >= 0 with images), got {self.obs_dim}"
+                             f" and {self.action_dim}")
         if self.t_obs < 1 or self.t_pred < 1:
             raise ValueError(f"t_obs and t_pred must be >= 1, got {self.t_obs} and {self.t_pred}")
         if not 1 <= self.t_act <= self.t_pred:
@@ -118,19 +124,32 @@ class Policy(nn.Module):
 
     # -- checks ---------------------------------------------------------------------------------------------
 
-    def _check_inputs(self, obs: Tensor, init_pos: Tensor, init_vel: Tensor) -> int:
+    def _check_inputs(self, obs: Tensor, init_pos: Tensor, init_vel: Tensor,
+                      images: dict[str, Tensor] | None = None) -> int:
         c = self.config
         batch = obs.shape[0] if isinstance(obs, Tensor) and obs.dim() == 3 else -1
         check_tensor("obs", obs, (batch, c.t_obs, c.obs_dim), f"(B, t_obs={c.t_obs}, O={c.obs_dim})")
         check_tensor("init_pos", init_pos, (batch, c.action_dim), f"(B, D={c.action_dim})")
         check_tensor("init_vel", init_vel, (batch, c.action_dim), f"(B, D={c.action_dim})")
+        missing = [k for k in c.images.keys if k not in (images or {})]
+        if missing:
+            raise ValueError(f"images: missing camera(s) {missing}; this policy reads {list(c.images.keys)}")
+        H, W = c.images.resize
+        for key in c.images.keys:
+            frames = images[key]
+            if not isinstance(frames, Tensor) or frames.dtype not in (torch.uint8, torch.float32, torch.float64):
+                raise ValueError(f"images[{key!r}]: expected a uint8 or float tensor, got "
+                                 f"{getattr(frames, 'dtype', type(frames).__name__)}")
+            if tuple(frames.shape) != (batch, c.t_obs, 3, H, W):
+                raise ValueError(f"images[{key!r}] must have shape (B, t_obs={c.t_obs}, 3, H={H}, W={W}), got "
+                                 f"{tuple(frames.shape)}")
         return batch
 
     def _check_batch(self, batch: dict[str, Tensor]) -> int:
         missing = [k for k in BATCH_KEYS if k not in batch]
         if missing:
             raise ValueError(f"batch is missing key(s) {missing}; expected {list(BATCH_KEYS)}")
-        size = self._check_inputs(batch["obs"], batch["init_pos"], batch["init_vel"])
+        size = self._check_inputs(batch["obs"], batch["init_pos"], batch["init_vel"], batch.get("images"))
         c = self.config
         check_tensor("batch['action']", batch["action"], (size, c.window, c.action_dim),
                     f"(B, t_obs - 1 + t_pred={c.window}, D={c.action_dim})")
@@ -141,9 +160,9 @@ class Policy(nn.Module):
     def compute_loss(self, batch: dict[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
         """Mean training loss of a batch (keys and shapes in this module's docstring): a scalar tensor.
 
-        `generator` fixes the noise levels and noise of this step."""
+        `generator` fixes the noise levels and noise of this step (and the image crops)."""
         self._check_batch(batch)
-        return self._loss(batch, generator)
+        return self._loss(batch, self.encode(batch["obs"], batch.get("images"), generator), generator)
 
     def forward(self, batch: dict[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
         """The training loss, so that DistributedDataParallel (which hooks `forward`) can wrap a policy."""
@@ -155,6 +174,7 @@ class Policy(nn.Module):
         init_pos: Tensor,
         init_vel: Tensor,
         *,
+        images: dict[str, Tensor] | None = None,
         dt_out: float | None = None,
         generator: torch.Generator | None = None,
     ) -> Tensor:
@@ -163,16 +183,32 @@ class Policy(nn.Module):
         Args:
             obs: (B, t_obs, O), oldest first.
             init_pos: (B, D) the previous commanded action; init_vel: (B, D) its velocity per second.
+            images: with config.images.keys, {key: (B, t_obs, 3, H, W)} frames at images.resize (centre-cropped).
             dt_out: None for the chunk at the control rate; else the same horizon sampled every dt_out seconds
                 (MPD re-decodes its ProDMP, the others interpolate linearly).
             generator: fixes the initial noise (and any sampler noise).
         Returns:
             (B, t_pred, D) actions at dt, ..., t_pred dt, or (B, K, D) at dt_out, ..., K dt_out.
         """
-        self._check_inputs(obs, init_pos, init_vel)
+        self._check_inputs(obs, init_pos, init_vel, images)
         times = None if dt_out is None else dense_times(self.config.t_pred, self.config.dt, dt_out)
         with torch.inference_mode(), _eval_mode(self):
-            return self._sample(obs, init_pos, init_vel, times, generator)
+            return self._sample(self.encode(obs, images), init_pos, init_vel, times, generator)
+
+    def encode(self, obs: Tensor, images: dict[str, Tensor] | None = None,
+               generator: torch.Generator | None = None) -> Tensor:
+        """The network's observation condition: (B, t_obs, O') tokens or (B, O') for DP-C. Frames are scaled to
+        [0, 1] and cropped to images.crop: at random in training mode (one crop per sample, from `generator`),
+        centred otherwise."""
+        if not self.config.images.keys:
+            return self.encoder(obs)
+        crop = self.config.images.crop
+        frames = {}
+        for key in self.config.images.keys:
+            x = images[key]
+            x = x.to(obs.dtype) / 255.0 if x.dtype == torch.uint8 else x.to(obs.dtype)
+            frames[key] = random_crop(x, crop, generator) if self.training else center_crop(x, crop)
+        return self.encoder(obs, frames)
 
     def param_groups(self) -> list[dict]:
         """AdamW groups: the model's decay rule (nets/groups.py) at optim.weight_decay, the encoder's at
@@ -183,11 +219,13 @@ class Policy(nn.Module):
                  for g in decay_groups(self, o.weight_decay)]
         return [g for g in model + decay_groups(self.encoder, o.encoder_weight_decay) if g["params"]]
 
-    def _loss(self, batch: dict[str, Tensor], generator: torch.Generator | None) -> Tensor:
+    def _loss(self, batch: dict[str, Tensor], state: Tensor, generator: torch.Generator | None) -> Tensor:
+        """The loss of a batch whose observations are encoded in `state` (see `encode`)."""
         raise NotImplementedError
 
-    def _sample(self, obs: Tensor, init_pos: Tensor, init_vel: Tensor, times: Tensor | None,
+    def _sample(self, state: Tensor, init_pos: Tensor, init_vel: Tensor, times: Tensor | None,
                 generator: torch.Generator | None) -> Tensor:
+        """A chunk for encoded observations `state` (see `encode`)."""
         raise NotImplementedError
 
     def _noise(self, shape: tuple[int, ...], like: Tensor, generator: torch.Generator | None) -> Tensor:

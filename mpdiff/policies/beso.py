@@ -13,7 +13,7 @@ from torch import Tensor
 
 from mpdiff.diffusion.score import LOSS_WEIGHTINGS, DiffusionConfig, ScoreDiffusion
 from mpdiff.nets.conditions import Cond, conditions_by_level
-from mpdiff.nets.encoders import StateTokens
+from mpdiff.nets.encoders import make_encoder
 from mpdiff.nets.transformer import CausalTransformer, TransformerConfig
 from mpdiff.policies.base import OptimConfig, Policy, PolicyConfig, interpolate_linear
 
@@ -44,7 +44,7 @@ class BESOPolicy(Policy):
         super().__init__(config)
         c = config
         self.diffusion = ScoreDiffusion(c.diffusion, "edm", c.loss_weighting)
-        self.encoder = StateTokens(c.obs_dim, c.t_obs)
+        self.encoder = make_encoder("tokens", c.obs_dim, c.t_obs, c.images)
         self.net = CausalTransformer(c.net, c.action_dim, self.encoder.out_dim, c.t_obs, c.horizon, c.action_dim,
                                      readout="all", memory_mask=c.predict_past)
 
@@ -53,18 +53,17 @@ class BESOPolicy(Policy):
         precomputed condition for (sigma, state), if any."""
         return self.diffusion.denoise(lambda x_in, c_noise: self.net(x_in, c_noise, state, cond=cond), x, sigma)
 
-    def _loss(self, batch: dict[str, Tensor], generator: torch.Generator | None) -> Tensor:
+    def _loss(self, batch: dict[str, Tensor], state: Tensor, generator: torch.Generator | None) -> Tensor:
         target = batch["action"][:, -self.config.horizon:]
         x, sigma = self.diffusion.add_noise(target, generator)
-        return self.diffusion.loss(self.denoise(x, sigma, self.encoder(batch["obs"])), target, sigma).mean()
+        return self.diffusion.loss(self.denoise(x, sigma, state), target, sigma).mean()
 
-    def _sample(self, obs: Tensor, init_pos: Tensor, init_vel: Tensor, times: Tensor | None,
+    def _sample(self, state: Tensor, init_pos: Tensor, init_vel: Tensor, times: Tensor | None,
                 generator: torch.Generator | None) -> Tensor:
         c = self.config
-        state = self.encoder(obs)
-        levels, c_noise = self.diffusion.levels(obs.dtype)
+        levels, c_noise = self.diffusion.levels(state.dtype)
         conds = conditions_by_level(self.net, levels, c_noise, state)
         x = self.diffusion.sample(lambda x, sigma: self.denoise(x, sigma, state, conds.get(sigma[0].item())),
-                                  (obs.shape[0], c.horizon, c.action_dim), obs, generator)
+                                  (state.shape[0], c.horizon, c.action_dim), state, generator)
         chunk = x[:, -c.t_pred:]
         return chunk if times is None else interpolate_linear(chunk, init_pos, c.dt, times.to(chunk))

@@ -14,7 +14,7 @@ from torch import Tensor
 
 from mpdiff.diffusion.ddpm import DDPMSchedule, sample_ddim, sample_ddpm
 from mpdiff.nets.conditions import Cond, conditions_by_level
-from mpdiff.nets.encoders import FlattenHistory, StateTokens
+from mpdiff.nets.encoders import make_encoder
 from mpdiff.nets.transformer import CausalTransformer, TransformerConfig
 from mpdiff.nets.unet1d import ConditionalUnet1D, UNetConfig
 from mpdiff.policies.base import OptimConfig, Policy, PolicyConfig, interpolate_linear
@@ -78,19 +78,18 @@ class DiffusionPolicy(Policy):
         """eps(x_t, t) for one sampling run with the observations fixed."""
         return lambda x, t: self.eps(x, t, state)
 
-    def _loss(self, batch: dict[str, Tensor], generator: torch.Generator | None) -> Tensor:
+    def _loss(self, batch: dict[str, Tensor], state: Tensor, generator: torch.Generator | None) -> Tensor:
         target = batch["action"][:, -self.config.horizon:]
         t = torch.randint(0, self.schedule.num_train_steps, (target.shape[0],), generator=generator,
                           device=target.device)
         noise = self._noise(target.shape, target, generator)
         x_t = self.schedule.add_noise(target, noise, t)
-        return F.mse_loss(self.eps(x_t, t, self.encoder(batch["obs"])), noise)
+        return F.mse_loss(self.eps(x_t, t, state), noise)
 
-    def _sample(self, obs: Tensor, init_pos: Tensor, init_vel: Tensor, times: Tensor | None,
+    def _sample(self, state: Tensor, init_pos: Tensor, init_vel: Tensor, times: Tensor | None,
                 generator: torch.Generator | None) -> Tensor:
         c, d = self.config, self.config.ddpm
-        state = self.encoder(obs)
-        x = self._noise((obs.shape[0], c.horizon, c.action_dim), obs, generator)
+        x = self._noise((state.shape[0], c.horizon, c.action_dim), state, generator)
         sampler = sample_ddpm if d.sampler == "ddpm" else sample_ddim
         x = sampler(self._eps_model(state), x, self.schedule, d.num_steps, clip_sample=d.clip_sample,
                     generator=generator)
@@ -104,7 +103,7 @@ class DPTPolicy(DiffusionPolicy):
     def __init__(self, config: DPTConfig) -> None:
         super().__init__(config)
         c = config
-        self.encoder = StateTokens(c.obs_dim, c.t_obs)
+        self.encoder = make_encoder("tokens", c.obs_dim, c.t_obs, c.images)
         self.net = CausalTransformer(c.net, c.action_dim, self.encoder.out_dim, c.t_obs, c.horizon, c.action_dim,
                                      readout="all", memory_mask=c.predict_past)
 
@@ -123,7 +122,7 @@ class DPCPolicy(DiffusionPolicy):
     def __init__(self, config: DPCConfig) -> None:
         super().__init__(config)
         c = config
-        self.encoder = FlattenHistory(c.obs_dim, c.t_obs)
+        self.encoder = make_encoder("flat", c.obs_dim, c.t_obs, c.images)
         self.net = ConditionalUnet1D(c.net, c.action_dim, self.encoder.out_dim)
 
     def eps(self, x: Tensor, t: Tensor, state: Tensor) -> Tensor:

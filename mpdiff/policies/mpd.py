@@ -26,7 +26,7 @@ from torch import Tensor
 from mpdiff.diffusion.karras import append_dims
 from mpdiff.diffusion.score import LOSS_WEIGHTINGS, DiffusionConfig, ScoreDiffusion
 from mpdiff.nets.conditions import Cond, conditions_by_level
-from mpdiff.nets.encoders import StateTokens
+from mpdiff.nets.encoders import make_encoder
 from mpdiff.nets.mlp import FiLMMLP, MLPConfig
 from mpdiff.nets.transformer import CausalTransformer, TransformerConfig
 from mpdiff.nets.unet1d import UNetConfig, UNetReadout
@@ -99,7 +99,7 @@ class MPDPolicy(Policy):
             goal_scale=p.goal_scale, num_basis_outside=p.num_basis_outside, auto_scale_basis=p.auto_scale_basis,
         )
         self.diffusion = ScoreDiffusion(c.diffusion, PRECONDS[c.precond], c.loss_weighting)
-        self.encoder = StateTokens(c.obs_dim, c.t_obs)
+        self.encoder = make_encoder("tokens", c.obs_dim, c.t_obs, c.images)
         cond_dim = self.encoder.out_dim + (2 * c.action_dim if c.condition_on_init else 0)
         if c.backbone == "mlp":
             self.net: CausalTransformer | FiLMMLP | UNetReadout = FiLMMLP(c.mlp, c.action_dim, cond_dim, c.t_obs,
@@ -132,17 +132,16 @@ class MPDPolicy(Policy):
         start = torch.cat([init_pos, init_vel * self.config.dt], dim=-1)[:, None].expand(-1, state.shape[1], -1)
         return torch.cat([state, start], dim=-1)
 
-    def _loss(self, batch: dict[str, Tensor], generator: torch.Generator | None) -> Tensor:
+    def _loss(self, batch: dict[str, Tensor], state: Tensor, generator: torch.Generator | None) -> Tensor:
         target = batch["action"][:, -self.config.t_pred:]  # a_t .. a_{t + t_pred - 1}
         x, sigma = self.diffusion.add_noise(target, generator)
-        denoised, _ = self.denoise(x, sigma, self.encoder(batch["obs"]), batch["init_pos"], batch["init_vel"])
+        denoised, _ = self.denoise(x, sigma, state, batch["init_pos"], batch["init_vel"])
         return self.diffusion.loss(denoised, target, sigma).mean()
 
-    def _sample(self, obs: Tensor, init_pos: Tensor, init_vel: Tensor, times: Tensor | None,
+    def _sample(self, state: Tensor, init_pos: Tensor, init_vel: Tensor, times: Tensor | None,
                 generator: torch.Generator | None) -> Tensor:
         c = self.config
-        state = self.encoder(obs)
-        levels, c_noise = self.diffusion.levels(obs.dtype)
+        levels, c_noise = self.diffusion.levels(state.dtype)
         conds = conditions_by_level(self.net, levels, c_noise, self._state(state, init_pos, init_vel))
         final_params = None
 
@@ -151,7 +150,7 @@ class MPDPolicy(Policy):
             chunk, final_params = self.denoise(x, sigma, state, init_pos, init_vel, conds.get(sigma[0].item()))
             return chunk
 
-        chunk = self.diffusion.sample(denoise, (obs.shape[0], c.t_pred, c.action_dim), obs, generator)
+        chunk = self.diffusion.sample(denoise, (state.shape[0], c.t_pred, c.action_dim), state, generator)
         if times is None:
             return chunk
         # The schedule ends at sigma = 0, where every sampler returns the last denoised estimate: that ProDMP.
