@@ -48,7 +48,29 @@ class Agent:
                 raise InputError(f"history[{key!r}]: expected {width} values per step, got {array[0].size}")
         if rows < self.t_obs:
             raise InputError(f"history: needs at least t_obs = {self.t_obs} rows, got {rows}")
+        for key in self.spec.image_keys:
+            frames = history.get(key)
+            if frames is None:
+                raise InputError(f"history: missing camera {key!r} (uint8 frames (K, H, W, 3))")
+            frames = np.asarray(frames)
+            if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3 or len(frames) < self.t_obs:
+                raise InputError(f"history[{key!r}]: expected uint8 RGB frames (K >= {self.t_obs}, H, W, 3), got "
+                                 f"{frames.dtype} {frames.shape}")
         return rows
+
+    def _frames(self, histories: list[dict[str, np.ndarray]]) -> dict[str, torch.Tensor] | None:
+        """The last t_obs frames of each camera, resized as in training: {key: (B, t_obs, 3, H, W) uint8}."""
+        if not self.spec.image_keys:
+            return None
+        from mpdiff.data.images import resize
+
+        size = self.policy.config.images.resize
+        out = {}
+        for key in self.spec.image_keys:
+            x = torch.as_tensor(np.stack([np.asarray(h[key])[-self.t_obs:] for h in histories]))  # (B, T, H, W, 3)
+            x = resize(x.permute(0, 1, 4, 2, 3).float(), size).round().clamp(0, 255).to(torch.uint8)
+            out[key] = x.to(self.device)
+        return out
 
     def act(self, history: dict[str, np.ndarray], *, dt_out: float | None = None,
             generator: torch.Generator | None = None) -> np.ndarray:
@@ -57,7 +79,8 @@ class Agent:
         Args:
             history: {key: (K, ...) array} in raw units, oldest first, K >= t_obs rows ending at the current step:
                 the observation keys and the action key (the commanded action of each step; the current step's
-                is unknown and ignored, NaN allowed). Rows before the last t_obs only feed the velocities.
+                is unknown and ignored, NaN allowed), and for a camera policy its frames, uint8 (K, H, W, 3) at
+                any size (resized as in training). Rows before the last t_obs only feed the velocities.
                 A window cut from a demonstration folder can be passed as it is; extra keys are ignored.
             dt_out: resample the chunk every dt_out seconds (MPD: ProDMP re-decoding).
         Returns:
@@ -80,7 +103,8 @@ class Agent:
             pos.append(action[-2])
             vel.append(action_vel[-2])
         to = lambda x: torch.as_tensor(np.stack(x), dtype=torch.float32, device=self.device)  # noqa: E731
-        chunk = self.policy.predict(to(obs), to(pos), to(vel), dt_out=dt_out, generator=generator)
+        chunk = self.policy.predict(to(obs), to(pos), to(vel), images=self._frames(histories), dt_out=dt_out,
+                                    generator=generator)
         shape = np.asarray(histories[0][self.spec.action_key]).shape[1:]
         raw = self.normalizer.denormalize(self.spec.action_key, chunk.cpu().double().numpy())
         return raw.reshape(*raw.shape[:2], *shape)

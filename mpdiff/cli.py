@@ -123,6 +123,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                     help="optimiser steps (default: the profile's)")
     tr.add_argument("--num-demos", type=_positive_int, default=None, metavar="K",
                     help="use only the first K demonstrations in sorted order (all by default)")
+    tr.add_argument("--obs", default="state", choices=("state", "rgb", "rgb+state"),
+                    help="what the policy observes: the dataset's state keys, the camera frames (rgb, recorded by"
+                         " mpdiff demos --images; each step's frame through a ResNet-18) or both")
     tr.add_argument("--seed", type=int, default=None, metavar="S", help="seed of split, order, noise and weights "
                     "(default: the profile's, 0)")
     tr.add_argument("--out", default=None, metavar="RUN_DIR", help="run directory (default: runs/<task>-<policy>)")
@@ -207,6 +210,8 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
                     help="auto, cpu or cuda, for the policy (default cpu, unlike train's auto: the result's latency"
                          " is then the CPU's unless asked)")
     _add_threads(ev)
+    ev.add_argument("--latency-calls", type=_positive_int, default=200, metavar="N",
+                    help="batch-1 agent.act calls timed for the latency figure")
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -412,7 +417,7 @@ def _cmd_train(args: argparse.Namespace, extra: list[str]) -> int:
             raise InputError("--data: required (or --resume RUN_DIR)")
         train_over = {"train.checkpoint_every": args.checkpoint_every} if args.checkpoint_every else {}
         cfg, demos = resolve_config(args.data, args.policy, args.preset, args.task, args.num_demos,
-                                    overrides | train_over, steps=args.steps, seed=args.seed)
+                                    overrides | train_over, steps=args.steps, seed=args.seed, obs=args.obs)
         run_dir = Path(args.out or f"runs/{args.task or Path(args.data).name}-{args.policy}")
         if (run_dir / "config.json").exists():
             raise InputError(f"--out: {run_dir} already holds a run; use --resume {run_dir} or another --out")
@@ -497,7 +502,7 @@ def _cmd_eval(args: argparse.Namespace, extra: list[str]) -> int:
                         workers=args.workers, t_act=args.t_act, control_hz=args.control_hz, videos=args.video,
                         timeout_s=args.timeout)
     result = evaluate(args.run, cfg, args.out, checkpoint=args.checkpoint, device=resolve_device(args.device),
-                      progress=not args.no_progress, force=args.force)
+                      progress=not args.no_progress, force=args.force, latency_calls=args.latency_calls)
     print(format_result(result))
     print(f"result -> {args.out or Path(args.run) / 'eval' / f'{args.task}.json'}")
     return 0

@@ -8,6 +8,7 @@ processes with DistributedSampler and rank 0 alone writes.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -83,13 +84,18 @@ class RunConfig:
     policy: dict = field(default_factory=dict)  # the policy's config, as to_dict gives it
 
 
+OBS_CHOICES = ("state", "rgb", "rgb+state")  # what a policy observes: the dataset's state keys, its camera, or both
+CAMERA_KEY = "rgb"  # the frames `mpdiff demos --images` records
+
+
 def resolve_config(data: str, policy_name: str, preset: str = "cpu", task: str | None = None,
                    num_demos: int | None = None, overrides: dict[str, Any] | None = None,
-                   steps: int | None = None, seed: int | None = None) -> tuple[RunConfig, list]:
+                   steps: int | None = None, seed: int | None = None, obs: str = "state") -> tuple[RunConfig, list]:
     """Build the run config from presets (train.yaml, tasks.yaml, policies.yaml) and dotted overrides.
 
     Overrides `train.*` go to TrainConfig, `data.*` to the DatasetSpec, all others to the policy config
-    (e.g. `optim.lr`, `net.d_model`). Returns the config and the loaded demonstrations."""
+    (e.g. `optim.lr`, `net.d_model`). `obs`: "state" (the dataset description's keys, and its image keys if it
+    names any), "rgb" (the camera only) or "rgb+state". Returns the config and the loaded demonstrations."""
     if policy_name not in POLICIES:
         raise InputError(f"--policy: unknown policy {policy_name!r}; known: {', '.join(POLICIES)}")
     if preset not in PRESETS:
@@ -98,6 +104,12 @@ def resolve_config(data: str, policy_name: str, preset: str = "cpu", task: str |
     spec = load_spec(Path(data), task)
     if "data" in over:
         spec = from_dict(DatasetSpec, merge(to_dict(spec), over.pop("data")), prefix="data.")
+    if obs not in OBS_CHOICES:
+        raise InputError(f"--obs: expected one of {', '.join(OBS_CHOICES)}, got {obs!r}")
+    if obs != "state":
+        cameras = spec.image_keys or (CAMERA_KEY,)
+        spec = dataclasses.replace(spec, image_keys=cameras, obs_keys=() if obs == "rgb" else spec.obs_keys,
+                                   velocities={} if obs == "rgb" else spec.velocities)
     task_presets = load_preset("tasks.yaml").get(task or "", {})
     train_values = merge(load_preset("train.yaml")[preset], task_presets.get("train", {}).get(preset, {}))
     train_values = merge(train_values, over.pop("train", {}))
@@ -115,6 +127,8 @@ def resolve_config(data: str, policy_name: str, preset: str = "cpu", task: str |
                         task_presets.get("policy_by_profile", {}).get(preset, {}).get(policy_name, {}))
     policy_over = merge(policy_over, over)
     policy_over["dt"] = spec.dt
+    if spec.image_keys:
+        policy_over["images.keys"] = list(spec.image_keys)
     cfg = policy_config(policy_name, obs_dim, action_dim, preset, _dotted(policy_over))
     # absolute, so that `mpdiff train --resume` works from any folder
     run = RunConfig(data=str(Path(data).resolve()), policy_name=policy_name, preset=preset, task=task,
@@ -255,7 +269,8 @@ def validate(policy: Policy, windows: Windows, batch_size: int, seed: int, devia
         index = torch.linspace(0, len(windows) - 1, min(deviation_windows, len(windows)),
                                device=windows.starts.device).long()
         batch = windows.batch(index)
-        chunk = policy.predict(batch["obs"], batch["init_pos"], batch["init_vel"], generator=g)
+        chunk = policy.predict(batch["obs"], batch["init_pos"], batch["init_vel"], images=batch.get("images"),
+                               generator=g)
         target = batch["action"][:, -policy.config.t_pred:]
         out["start_dev"] = (chunk[:, 0] - target[:, 0]).norm(dim=-1).mean().item()
         out["end_dev"] = (chunk[:, -1] - target[:, -1]).norm(dim=-1).mean().item()
@@ -317,8 +332,9 @@ class Trainer:
             demos = load_demos(Path(cfg.data), spec.stored_keys, spec.image_keys, cfg.num_demos)
         self.train_demos, self.val_demos = split_demos(demos, spec.val_fraction, tc.seed)
         self.norm = fit_normalizer(self.train_demos, spec)
-        self.windows = make_windows(self.train_demos, spec, self.norm, pc["t_obs"], pc["t_pred"]).to(device)
-        self.val_windows = (make_windows(self.val_demos, spec, self.norm, pc["t_obs"], pc["t_pred"]).to(device)
+        size = tuple(pc["images"]["resize"])
+        self.windows = make_windows(self.train_demos, spec, self.norm, pc["t_obs"], pc["t_pred"], size).to(device)
+        self.val_windows = (make_windows(self.val_demos, spec, self.norm, pc["t_obs"], pc["t_pred"], size).to(device)
                             if self.val_demos else None)
         # -- policy, EMA, optimiser, schedule
         config_cls, _ = POLICIES[cfg.policy_name]

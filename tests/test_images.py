@@ -97,3 +97,67 @@ def test_every_policy_trains_and_predicts_on_frames_and_state(name: str) -> None
         policy.predict(*args)
     with pytest.raises(ValueError, match=r"images\['rgb'\] must have shape \(B, t_obs=\d, 3, H=72, W=72\)"):
         policy.predict(*args, images={"rgb": frames[..., :64, :64]})
+
+
+@pytest.mark.long
+def test_demos_with_images_train_and_evaluate_a_camera_policy_through_the_cli(tmp_path) -> None:
+    import json
+
+    from mpdiff.cli import main
+
+    data, run = tmp_path / "data", tmp_path / "run"
+    assert main(["demos", "--task", "btm", "--num", "2", "--images", "--out", str(data), "--workers", "1",
+                 "--no-progress"]) == 0
+    frames = np.load(data / "demo_0000" / "rgb.npz")["arr_0"]
+    assert frames.dtype == np.uint8 and frames.shape[1:] == (256, 256, 3) and frames.std() > 1
+    assert main(["train", "--data", str(data), "--task", "btm", "--obs", "rgb", "--policy", "mpd", "--preset",
+                 "tiny", "--steps", "3", "--out", str(run), "--no-progress", "--train.val_every=3"]) == 0
+    config = json.loads((run / "config.json").read_text())
+    assert config["dataset"]["image_keys"] == ["rgb"] and config["dataset"]["obs_keys"] == []
+    assert config["policy"]["images"]["keys"] == ["rgb"] and config["policy"]["obs_dim"] == 0
+    out = tmp_path / "eval.json"
+    assert main(["eval", str(run), "--task", "btm", "--episodes", "1", "--workers", "1", "--no-progress",
+                 "--latency-calls", "3", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["episodes"] == 1 and not result["failed_episodes"] and result["latency_ms"]["median_ms"] > 0
+
+
+def _camera_data(root, frames: list) -> None:
+    """Two demonstrations of 20 steps with an `rgb` key given as `frames` (one entry per demonstration)."""
+    import yaml
+
+    for i, rgb in enumerate(frames):
+        demo = root / f"demo_{i}"
+        demo.mkdir(parents=True)
+        np.savez(demo / "action.npz", np.random.default_rng(i).normal(size=(20, 2)))
+        np.savez(demo / "pos.npz", np.random.default_rng(i).normal(size=(20, 2)))
+        if isinstance(rgb, np.ndarray):
+            np.savez(demo / "rgb.npz", rgb)
+        else:
+            rgb(demo)
+    (root / "dataset.yaml").write_text(yaml.safe_dump({"obs_keys": ["pos"], "image_keys": ["rgb"]}))
+
+
+@pytest.mark.parametrize("case", ["channels", "dtype", "sizes", "missing", "corrupt png"])
+def test_bad_frames_exit_2_with_one_line_naming_the_file(case: str, tmp_path, capsys) -> None:
+    from PIL import Image
+
+    from mpdiff.cli import main
+
+    good = np.zeros((20, 32, 32, 3), np.uint8)
+    bad, needle = {
+        "channels": (np.zeros((20, 32, 32, 4), np.uint8), "rgb.npz"),
+        "dtype": (np.zeros((20, 32, 32, 3), np.float32), "rgb.npz"),
+        "sizes": (lambda d: [Image.fromarray(np.zeros((32 + (k == 5), 32, 3), np.uint8)).save(d / "rgb" / f"{k}.png")
+                             for k in [(d / "rgb").mkdir()] and range(20)], "5.png"),
+        "missing": (lambda d: None, "missing image key 'rgb'"),
+        "corrupt png": (lambda d: [(d / "rgb").mkdir(), *[Image.fromarray(good[0]).save(d / "rgb" / f"{k}.png")
+                                                          for k in range(20)], (d / "rgb" / "7.png").write_bytes(b"x")],
+                        "7.png"),
+    }[case]
+    _camera_data(tmp_path / "data", [good, bad])
+    capsys.readouterr()
+    code = main(["train", "--data", str(tmp_path / "data"), "--policy", "mpd", "--preset", "tiny", "--steps", "1",
+                 "--out", str(tmp_path / "run"), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and needle in err[0] and "demo_1" in err[0], err

@@ -46,17 +46,38 @@ class ImageSequence:
     def __len__(self) -> int:
         return self._length
 
-    def __getitem__(self, index: int) -> np.ndarray:
-        """Frame `index` as uint8 (H, W, 3)."""
-        if self.files:
-            from PIL import Image  # matplotlib's dependency; imported here so state-only use never needs it
+    def source(self, index: int) -> Path:
+        """The file that holds frame `index`."""
+        return self.files[index] if self.files else self.path
 
-            with Image.open(self.files[index]) as image:
-                return np.asarray(image.convert("RGB"))
+    def __getitem__(self, index: int) -> np.ndarray:
+        """Frame `index` as (H, W, C), C = 3 for RGB (PNGs: RGB, RGBA or palette images become RGB)."""
+        if self.files:
+            return _read_png(self.files[index])
         with np.load(self.path) as data:
-            frame = np.asarray(data[data.files[0]][index])
-        channels_first = frame.ndim == 3 and frame.shape[0] == 3 and frame.shape[-1] != 3
-        return np.moveaxis(frame, 0, -1) if channels_first else frame
+            return _channels_last(np.asarray(data[data.files[0]][index]))
+
+    def __iter__(self):  # noqa: ANN204
+        """Every frame in order; an .npz is read once."""
+        if self.files:
+            yield from (_read_png(p) for p in self.files)
+            return
+        for frame in _read_npz(self.path):
+            yield _channels_last(frame)
+
+
+def _read_png(path: Path) -> np.ndarray:
+    from PIL import Image  # matplotlib's dependency; imported here so state-only use never needs it
+
+    with Image.open(path) as image:
+        if image.mode not in ("RGB", "RGBA", "P"):
+            raise InputError(f"{path}: a {image.mode} image; expected RGB frames")
+        return np.asarray(image.convert("RGB"))
+
+
+def _channels_last(frame: np.ndarray) -> np.ndarray:
+    channels_first = frame.ndim == 3 and frame.shape[0] == 3 and frame.shape[-1] != 3
+    return np.moveaxis(frame, 0, -1) if channels_first else frame
 
 
 def _last_integer(path: Path) -> tuple[int, str]:

@@ -32,13 +32,13 @@ class DatasetSpec:
     # steps are also a window's current state (their targets: hold still), as Diffusion Policy's sampler pads
     skip_short: bool = False  # drop demonstrations shorter than one window instead of failing
     val_fraction: float = 0.1  # share of demonstrations held out, split by demonstration
-    image_keys: tuple[str, ...] = ()  # keys read lazily as frames
+    image_keys: tuple[str, ...] = ()  # cameras: keys read lazily as uint8 RGB frames, one network each
 
     def __post_init__(self) -> None:
         if not self.dt > 0:
             raise ValueError(f"dt must be > 0, got {self.dt}")
-        if not self.obs_keys:
-            raise ValueError("obs_keys must name at least one key")
+        if not self.obs_keys and not self.image_keys:
+            raise ValueError("obs_keys or image_keys must name at least one key")
         if self.normalization not in NORMALIZATIONS:
             raise ValueError(f"normalization must be one of {NORMALIZATIONS}, got {self.normalization!r}")
         if not 0.0 <= self.val_fraction < 1.0:

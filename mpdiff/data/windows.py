@@ -9,7 +9,7 @@ current time t is step t_obs - 1); the actions of every step form `action`, the 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -38,7 +38,8 @@ def features(arrays: dict[str, np.ndarray], spec: DatasetSpec, norm: Normalizer)
     flat = {k: norm.normalize(k, arrays[k].reshape(len(arrays[k]), -1)) for k in spec.stored_keys}
     for derived, source in spec.velocities.items():
         flat[derived] = backward_velocity(flat[source], spec.dt)
-    obs = np.concatenate([flat[k] for k in spec.obs_keys], axis=1)
+    obs = np.concatenate([flat[k] for k in spec.obs_keys], axis=1) if spec.obs_keys else \
+        np.zeros((len(flat[spec.action_key]), 0))  # cameras only
     action = flat[spec.action_key]
     return obs, action, backward_velocity(action, spec.dt)
 
@@ -64,6 +65,7 @@ class Windows:
     starts: Tensor  # (M,) long, index into the frames of each window's step 0
     t_obs: int
     t_pred: int
+    images: dict[str, Tensor] = field(default_factory=dict)  # key -> (N, 3, H, W) uint8 at images.resize
 
     def __len__(self) -> int:
         return len(self.starts)
@@ -76,23 +78,30 @@ class Windows:
         """Windows `index` (B,) as the policies' batch dict (keys and shapes in mpdiff.policies.base)."""
         frames = self.starts[index][:, None] + torch.arange(self.window, device=self.starts.device)  # (B, W)
         prev = frames[:, self.t_obs - 2]  # a_{t-1}
-        return {"obs": self.obs[frames[:, : self.t_obs]], "action": self.action[frames],
-                "init_pos": self.action[prev], "init_vel": self.action_vel[prev]}
+        batch = {"obs": self.obs[frames[:, : self.t_obs]], "action": self.action[frames],
+                 "init_pos": self.action[prev], "init_vel": self.action_vel[prev]}
+        if self.images:
+            batch["images"] = {k: v[frames[:, : self.t_obs]] for k, v in self.images.items()}
+        return batch
 
     def to(self, device: torch.device) -> Windows:
         return Windows(self.obs.to(device), self.action.to(device), self.action_vel.to(device),
-                       self.starts.to(device), self.t_obs, self.t_pred)
+                       self.starts.to(device), self.t_obs, self.t_pred,
+                       {k: v.to(device) for k, v in self.images.items()})
 
 
-def make_windows(demos: list[Demo], spec: DatasetSpec, norm: Normalizer, t_obs: int, t_pred: int) -> Windows:
+def make_windows(demos: list[Demo], spec: DatasetSpec, norm: Normalizer, t_obs: int, t_pred: int,
+                 image_size: tuple[int, int] | None = None) -> Windows:
     """Windows of t_obs + t_pred - 1 steps, stride 1, inside each demonstration (after `spec.pad_start` copies of
-    its first frame and `spec.pad_end` of its last; padded frames have zero velocity).
+    its first frame and `spec.pad_end` of its last; padded frames have zero velocity). The frames of
+    `spec.image_keys` are held as uint8 at `image_size` (H, W).
 
-    Raises InputError naming a demonstration shorter than one window, unless spec.skip_short."""
+    Raises InputError naming a demonstration shorter than one window, unless spec.skip_short, or a bad frame."""
     if t_obs < 2:
         raise InputError(f"t_obs: must be >= 2 (the initial state is the action before the current step), got {t_obs}")
     window = t_obs + t_pred - 1
     obs, action, vel, starts, offset = [], [], [], [], 0
+    frames: dict[str, list[Tensor]] = {k: [] for k in spec.image_keys}
     for demo in demos:
         arrays = demo.arrays
         if spec.pad_start or spec.pad_end:
@@ -104,6 +113,10 @@ def make_windows(demos: list[Demo], spec: DatasetSpec, norm: Normalizer, t_obs: 
                 continue
             raise InputError(f"{demo.path}: {length} steps, shorter than one window of t_obs + t_pred - 1 = {window}")
         o, a, v = features(arrays, spec, norm)
+        for key in spec.image_keys:
+            x = read_frames(demo, key, image_size)
+            frames[key].append(torch.cat([x[:1].expand(spec.pad_start, -1, -1, -1), x,
+                                          x[-1:].expand(spec.pad_end, -1, -1, -1)]))
         obs.append(o)
         action.append(a)
         vel.append(v)
@@ -112,4 +125,30 @@ def make_windows(demos: list[Demo], spec: DatasetSpec, norm: Normalizer, t_obs: 
     if not starts:
         raise InputError(f"no demonstration is as long as one window ({window} steps)")
     cat = lambda parts: torch.from_numpy(np.concatenate(parts).astype(np.float32))  # noqa: E731
-    return Windows(cat(obs), cat(action), cat(vel), torch.from_numpy(np.concatenate(starts)), t_obs, t_pred)
+    return Windows(cat(obs), cat(action), cat(vel), torch.from_numpy(np.concatenate(starts)), t_obs, t_pred,
+                   {k: torch.cat(v) for k, v in frames.items()})
+
+
+def read_frames(demo: Demo, key: str, size: tuple[int, int] | None) -> Tensor:
+    """All frames of one camera of a demonstration as uint8 (T, 3, H, W), resized to `size` (H, W).
+
+    Raises InputError naming the file of a frame that is not uint8 RGB or not the size of the first."""
+    from mpdiff.data.images import resize
+
+    sequence = demo.images[key]
+    out, first, frames = [], None, iter(sequence)
+    for i in range(len(sequence)):
+        try:
+            frame = next(frames)
+        except (OSError, ValueError, KeyError, EOFError) as e:  # PIL's unreadable image is an OSError
+            raise InputError(f"{sequence.source(i)}: cannot read frame {i} ({e})") from e
+        if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[-1] != 3:
+            raise InputError(f"{sequence.source(i)}: frame {i} is {frame.dtype} {frame.shape}; expected uint8 RGB "
+                             "(H, W, 3)")
+        if first is not None and frame.shape != first:
+            raise InputError(f"{sequence.source(i)}: frame {i} is {frame.shape[0]}x{frame.shape[1]}, the first is "
+                             f"{first[0]}x{first[1]}")
+        first = frame.shape
+        x = torch.from_numpy(np.array(frame)).permute(2, 0, 1)[None].float()  # a copy: PIL arrays are read-only
+        out.append(x if size is None else resize(x, size))
+    return torch.cat(out).round().clamp(0, 255).to(torch.uint8)

@@ -23,10 +23,13 @@ def has_diverged(data: mujoco.MjData, count_before: int) -> bool:
     return not finite or instability_count(data) > count_before
 
 
-class Offscreen:
-    """A 256 x 256 offscreen renderer without shadows, created on the first frame (never in the constructor)."""
+CAMERA_SIZE = 256  # pixels of the task camera's square frames (the authors' image size before their crop)
 
-    def __init__(self, model: mujoco.MjModel, camera: str, size: int = 256) -> None:
+
+class Offscreen:
+    """A square offscreen renderer without shadows, created on the first frame (never in the constructor)."""
+
+    def __init__(self, model: mujoco.MjModel, camera: str, size: int = CAMERA_SIZE) -> None:
         self.model, self.camera, self.size = model, camera, size
         self._renderer: mujoco.Renderer | None = None
 

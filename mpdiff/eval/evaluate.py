@@ -24,6 +24,7 @@ import torch
 from mpdiff.agent import Agent, load
 from mpdiff.data.demos import load_demos
 from mpdiff.data.windows import split_demos
+from mpdiff.envs.base import CAMERA_SIZE
 from mpdiff.errors import InputError
 from mpdiff.eval.latency import time_calls
 from mpdiff.eval.measure import demo_record, episode_metrics, relative_to, stream_metrics, summarise
@@ -149,6 +150,9 @@ def policy_latency(agent: Agent, episode: Episode, view: TaskView, per_step: int
     history = {k: v[: agent.t_obs + 1] for k, v in history.items()} if history else None
     if not history or len(next(iter(history.values()))) < agent.t_obs:
         return None
+    # A camera policy's frames: their content does not change the time, their size is the task camera's
+    frames = np.full((agent.t_obs + 1, CAMERA_SIZE, CAMERA_SIZE, 3), 128, np.uint8)
+    history |= {k: frames for k in agent.spec.image_keys}
     latency = {"batch": 1, **_latency(agent, history, None, calls)}
     if per_step is not None:
         latency["dense"] = _latency(agent, history, view.dt / per_step, calls)

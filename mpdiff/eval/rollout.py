@@ -139,7 +139,11 @@ class _Loop:
         self.on_chunk, self.on_episode = on_chunk, on_episode
         self.keep = agent.t_obs + 1  # one more row than observed: the action velocity of the previous step
         self.generator = torch.Generator(device=agent.device).manual_seed(cfg.seed)
-        render = cfg.videos > 0
+        cameras = agent.spec.image_keys
+        if len(cameras) > 1:
+            raise InputError(f"the run's policy reads {len(cameras)} cameras ({', '.join(cameras)}); the simulated "
+                             "tasks render one")
+        render = cfg.videos > 0 or bool(cameras)  # frames for the videos and for a camera policy
         self.workers = [Worker(cfg.task, render, make_env, cfg.timeout_s)
                         for _ in range(min(cfg.workers, cfg.episodes))]
         self.slots = [_Slot(w) for w in self.workers]
@@ -210,7 +214,8 @@ class _Loop:
             slot.history = {k: [np.asarray(obs[k], np.float64)] * self.keep for k in spec.stored_keys
                             if k != spec.action_key}
             slot.history[spec.action_key] = [np.asarray(start, np.float64)] * self.keep
-            if frame is not None:
+            slot.history |= {k: [frame] * self.keep for k in spec.image_keys}
+            if frame is not None and self.cfg.videos:
                 slot.episode.frames.append(frame)
             if self.per_step is not None:
                 slot.episode.stream.append(np.asarray(start, np.float64)[None])
@@ -237,13 +242,14 @@ class _Loop:
             reply = self.reply_or_fail(slot, reason, deadline)
             if reply is None:
                 continue
-            ended = _record(slot, reply[1], actions, steps, self.agent.spec, self.view, self.keep)
+            ended = _record(slot, reply[1], actions, steps, self.agent.spec, self.view, self.keep,
+                            self.cfg.videos > 0)
             if ended or slot.episode.chunks >= self.max_chunks:
                 self.finish(slot)
 
 
 def _record(slot: _Slot, out: list, actions: np.ndarray, paths: np.ndarray | None, spec, view: TaskView,  # noqa: ANN001
-            keep: int) -> bool:
+            keep: int, videos: bool) -> bool:
     """Append the executed steps to the episode and the history; whether the episode ended."""
     ep = slot.episode
     for j, (obs, info, ended, frame) in enumerate(out):
@@ -253,12 +259,16 @@ def _record(slot: _Slot, out: list, actions: np.ndarray, paths: np.ndarray | Non
         ep.infos.append(info)
         if paths is not None:
             ep.stream.append(np.clip(paths[j], view.low, view.high))
-        if frame is not None:
+        if frame is not None and videos:
             ep.frames.append(frame)
         slot.history[spec.action_key][-1] = np.asarray(actions[j], np.float64)
         for key, hist in slot.history.items():
-            hist.append(np.asarray(obs[key], np.float64) if key != spec.action_key else np.full_like(hist[-1],
-                                                                                                  np.nan))
+            if key in spec.image_keys:
+                hist.append(frame)
+            elif key == spec.action_key:
+                hist.append(np.full_like(hist[-1], np.nan))
+            else:
+                hist.append(np.asarray(obs[key], np.float64))
             del hist[:-keep]
         slot.obs = obs
         if ended:

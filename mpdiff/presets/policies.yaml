@@ -16,15 +16,19 @@
 #      give both the same optimiser), MPD at 5e-4 after its 500: at the authors' 1e-4 they are far from converged
 #      within a CPU budget.
 #      Measured in docs/experiments/learning.md.
-# tiny: for tests only; a few seconds of training. The same policy recipes as cpu.
+#      Cameras (`mpdiff train --obs rgb`): frames resized to 96 and cropped to 84 (the paper: 256 and 224).
+# tiny: for tests only; a few seconds of training. The same policy recipes as cpu; cameras at 72 -> 64 through a
+#      ResNet-18 of a quarter of the width (16 stem channels).
 mpd:
   paper: {}
   cpu:
+    images: {resize: [96, 96], crop: [84, 84]}
     net: {n_layers: 4, d_model: 128, dropout_attn: 0.1}
     unet: {down_dims: [64, 128, 256], step_embed_dim: 64}
     prodmp: {auto_scale_basis: true}
     optim: {batch_size: 64, lr: 0.0005}
   tiny:
+    images: {resize: [72, 72], crop: [64, 64], width: 16, features: 32}
     net: {n_layers: 2, d_model: 64, n_heads: 4, dropout_attn: 0.0}
     mlp: {width: 128, n_blocks: 2, cond_dim: 64}
     unet: {down_dims: [16, 32, 64], step_embed_dim: 16}
@@ -33,11 +37,13 @@ mpd:
 beso:
   paper: {}
   cpu:
+    images: {resize: [96, 96], crop: [84, 84]}
     net: {n_layers: 4, d_model: 128, dropout_attn: 0.1, causal: false}
     loss_weighting: edm
     diffusion: {loc: -0.6931471805599453, sigma_max: 1.0}
     optim: {batch_size: 64, lr: 0.0005, warmup_steps: 500}
   tiny:
+    images: {resize: [72, 72], crop: [64, 64], width: 16, features: 32}
     net: {n_layers: 2, d_model: 64, n_heads: 4, dropout_attn: 0.0, causal: false}
     loss_weighting: edm
     diffusion: {loc: -0.6931471805599453, sigma_max: 1.0}
@@ -45,16 +51,20 @@ beso:
 dp_t:
   paper: {}
   cpu:
+    images: {resize: [96, 96], crop: [84, 84]}
     net: {n_layers: 4, d_model: 128, dropout_attn: 0.1, causal: false}
     optim: {batch_size: 64, lr: 0.0005, warmup_steps: 500}
   tiny:
+    images: {resize: [72, 72], crop: [64, 64], width: 16, features: 32}
     net: {n_layers: 2, d_model: 64, n_heads: 4, dropout_attn: 0.0, causal: false}
     optim: {batch_size: 64, warmup_steps: 20, lr: 0.001}
 dp_c:
   paper: {}
   cpu:
+    images: {resize: [96, 96], crop: [84, 84]}
     net: {down_dims: [64, 128, 256], step_embed_dim: 64}
     optim: {batch_size: 64}
   tiny:
+    images: {resize: [72, 72], crop: [64, 64], width: 16, features: 32}
     net: {down_dims: [16, 32, 64], step_embed_dim: 16}
     optim: {batch_size: 64, warmup_steps: 20, lr: 0.001}
