@@ -16,13 +16,16 @@
 #      give both the same optimiser), MPD at 5e-4 after its 500: at the authors' 1e-4 they are far from converged
 #      within a CPU budget.
 #      Measured in docs/experiments/learning.md.
-#      Cameras (`mpdiff train --obs rgb`): frames resized to 96 and cropped to 84 (the paper: 256 and 224).
+#      Cameras (`mpdiff train --obs rgb`): frames resized to 96 and cropped to 84 (the paper: 256 and 224), through a
+#      ResNet-18 of a quarter of the width (stem 16 channels, 0.7 M parameters with its keypoint head): an MPD
+#      training step at batch 64 takes 0.66 s on one AMD EPYC thread against 2.0 s at half and 6.8 s at the full
+#      width, so 5000 steps fit in about an hour (benchmarks/images.py, 2026-12-17).
 # tiny: for tests only; a few seconds of training. The same policy recipes as cpu; cameras at 72 -> 64 through a
 #      ResNet-18 of a quarter of the width (16 stem channels).
 mpd:
   paper: {}
   cpu:
-    images: {resize: [96, 96], crop: [84, 84]}
+    images: {resize: [96, 96], crop: [84, 84], width: 16}
     net: {n_layers: 4, d_model: 128, dropout_attn: 0.1}
     unet: {down_dims: [64, 128, 256], step_embed_dim: 64}
     prodmp: {auto_scale_basis: true}
@@ -37,7 +40,7 @@ mpd:
 beso:
   paper: {}
   cpu:
-    images: {resize: [96, 96], crop: [84, 84]}
+    images: {resize: [96, 96], crop: [84, 84], width: 16}
     net: {n_layers: 4, d_model: 128, dropout_attn: 0.1, causal: false}
     loss_weighting: edm
     diffusion: {loc: -0.6931471805599453, sigma_max: 1.0}
@@ -51,7 +54,7 @@ beso:
 dp_t:
   paper: {}
   cpu:
-    images: {resize: [96, 96], crop: [84, 84]}
+    images: {resize: [96, 96], crop: [84, 84], width: 16}
     net: {n_layers: 4, d_model: 128, dropout_attn: 0.1, causal: false}
     optim: {batch_size: 64, lr: 0.0005, warmup_steps: 500}
   tiny:
@@ -61,7 +64,7 @@ dp_t:
 dp_c:
   paper: {}
   cpu:
-    images: {resize: [96, 96], crop: [84, 84]}
+    images: {resize: [96, 96], crop: [84, 84], width: 16}
     net: {down_dims: [64, 128, 256], step_embed_dim: 64}
     optim: {batch_size: 64}
   tiny:
