@@ -94,8 +94,9 @@ def resolve_config(data: str, policy_name: str, preset: str = "cpu", task: str |
     """Build the run config from presets (train.yaml, tasks.yaml, policies.yaml) and dotted overrides.
 
     Overrides `train.*` go to TrainConfig, `data.*` to the DatasetSpec, all others to the policy config
-    (e.g. `optim.lr`, `net.d_model`). `obs`: "state" (the dataset description's keys, and its image keys if it
-    names any), "rgb" (the camera only) or "rgb+state". Returns the config and the loaded demonstrations."""
+    (e.g. `optim.lr`, `net.d_model`). `obs`: "state" (the dataset description's observation keys), "rgb" (its
+    cameras, `image_keys`, else the "rgb" frames of `mpdiff demos --images`) or "rgb+state" (both).
+    Returns the config and the loaded demonstrations."""
     if policy_name not in POLICIES:
         raise InputError(f"--policy: unknown policy {policy_name!r}; known: {', '.join(POLICIES)}")
     if preset not in PRESETS:
@@ -106,7 +107,9 @@ def resolve_config(data: str, policy_name: str, preset: str = "cpu", task: str |
         spec = from_dict(DatasetSpec, merge(to_dict(spec), over.pop("data")), prefix="data.")
     if obs not in OBS_CHOICES:
         raise InputError(f"--obs: expected one of {', '.join(OBS_CHOICES)}, got {obs!r}")
-    if obs != "state":
+    if obs == "state":
+        spec = dataclasses.replace(spec, image_keys=())
+    else:
         cameras = spec.image_keys or (CAMERA_KEY,)
         spec = dataclasses.replace(spec, image_keys=cameras, obs_keys=() if obs == "rgb" else spec.obs_keys,
                                    velocities={} if obs == "rgb" else spec.velocities)

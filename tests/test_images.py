@@ -100,7 +100,7 @@ def test_every_policy_trains_and_predicts_on_frames_and_state(name: str) -> None
 
 
 @pytest.mark.long
-def test_demos_with_images_train_and_evaluate_a_camera_policy_through_the_cli(tmp_path) -> None:
+def test_demos_with_images_train_and_evaluate_a_camera_policy_through_the_cli(tmp_path, capsys) -> None:
     import json
 
     from mpdiff.cli import main
@@ -109,6 +109,9 @@ def test_demos_with_images_train_and_evaluate_a_camera_policy_through_the_cli(tm
     assert main(["demos", "--task", "btm", "--num", "2", "--images", "--out", str(data), "--workers", "1",
                  "--no-progress"]) == 0
     frames = np.load(data / "demo_0000" / "rgb.npz")["arr_0"]
+    capsys.readouterr()
+    assert main(["info", str(data)]) == 0
+    assert "cameras rgb (train --obs rgb)" in capsys.readouterr().out  # the description names the camera
     assert frames.dtype == np.uint8 and frames.shape[1:] == (256, 256, 3) and frames.std() > 1
     assert main(["train", "--data", str(data), "--task", "btm", "--obs", "rgb", "--policy", "mpd", "--preset",
                  "tiny", "--steps", "3", "--out", str(run), "--no-progress", "--train.val_every=3"]) == 0
@@ -157,7 +160,7 @@ def test_bad_frames_exit_2_with_one_line_naming_the_file(case: str, tmp_path, ca
     }[case]
     _camera_data(tmp_path / "data", [good, bad])
     capsys.readouterr()
-    code = main(["train", "--data", str(tmp_path / "data"), "--policy", "mpd", "--preset", "tiny", "--steps", "1",
-                 "--out", str(tmp_path / "run"), "--no-progress"])
+    code = main(["train", "--data", str(tmp_path / "data"), "--obs", "rgb+state", "--policy", "mpd", "--preset",
+                 "tiny", "--steps", "1", "--out", str(tmp_path / "run"), "--no-progress"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and needle in err[0] and "demo_1" in err[0], err

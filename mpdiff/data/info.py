@@ -32,7 +32,8 @@ def dataset_summary(root: Path, task: str | None, t_obs: int, t_pred: int) -> di
         "windows": int(np.clip(lengths - window + 1, 0, None).sum()),
         "too_short": [d.path.name for d in demos if len(d) < window],
         "spec": None if spec is None else {"dt": spec.dt, "obs_keys": list(spec.obs_keys),
-                                           "action_key": spec.action_key, "normalization": spec.normalization},
+                                           "action_key": spec.action_key, "normalization": spec.normalization,
+                                           "image_keys": list(spec.image_keys)},
     }
 
 
@@ -44,7 +45,8 @@ def format_summary(s: dict) -> str:
     if s["spec"]:
         sp = s["spec"]
         lines.append(f"description: dt {sp['dt']:.4g} s, observations {', '.join(sp['obs_keys'])}, "
-                     f"actions {sp['action_key']}, normalisation {sp['normalization']}")
+                     f"actions {sp['action_key']}, normalisation {sp['normalization']}"
+                     + (f", cameras {', '.join(sp['image_keys'])} (train --obs rgb)" if sp["image_keys"] else ""))
     else:
         lines.append("description: none (add a dataset.yaml or pass --task)")
     lines.append(f"windows of t_obs + t_pred - 1 = {s['window']} steps: {s['windows']}"

@@ -122,7 +122,8 @@ def record_demos(task: str, num: int, out: Path, seed: int = 0, workers: int = 1
                 write_demo(out / f"demo_{index:04d}", arrays)
             bar.update(1)
     bar.close()
-    write_bytes_atomic(out / "dataset.yaml", yaml.safe_dump(spec.dataset_spec(), sort_keys=False).encode())
+    description = spec.dataset_spec() | ({"image_keys": ["rgb"]} if images else {})  # cameras: `train --obs rgb`
+    write_bytes_atomic(out / "dataset.yaml", yaml.safe_dump(description, sort_keys=False).encode())
     ok = [a for a in attempts if a["success"]]
     summary = {"task": task, "demos": len(ok), "failed_attempts": len(attempts) - len(ok), "missing": missing,
                "success_rate": len(ok) / max(1, len(attempts)),
