@@ -306,19 +306,19 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
 def _add_backend(parser: argparse.ArgumentParser) -> None:
     """The options of `sweep` and `bench` that say where and how the runs go."""
     parser.add_argument("--backend", default="local", choices=("local", "ray", "slurm"),
-                    help="local: a process pool on this machine; ray: one Ray task per run (a local instance, or"
-                         " --address); slurm: one array job per run through submitit")
+                        help="local: a process pool on this machine; ray: one Ray task per run (a local instance, or"
+                             " --address); slurm: one array job per run through submitit")
     parser.add_argument("--address", default=None, metavar="ADDR", help="Ray cluster to join (ray backend)")
     parser.add_argument("--max-parallel", type=_positive_int, default=None, metavar="K",
-                    help="runs at the same time (default: one per core)")
+                        help="runs at the same time (default: one per core)")
     parser.add_argument("--threads", type=_positive_int, default=None, metavar="N",
-                    help="torch threads per run (default: cores // K, so that parallel runs do not oversubscribe"
-                         " the cores)")
+                        help="torch threads per run (default: cores // K, so that parallel runs do not oversubscribe"
+                             " the cores)")
     parser.add_argument("--device", default="cpu", metavar="DEV",
-                    help="cpu, cuda or cuda:N for every run; with cuda, Ray and SLURM ask one GPU per run")
+                        help="cpu, cuda or cuda:N for every run; with cuda, Ray and SLURM ask one GPU per run")
     parser.add_argument("--slurm", action="append", default=[], metavar="KEY=VALUE",
-                    help="a submitit parameter for the slurm backend, e.g. --slurm slurm_partition=gpu"
-                         " --slurm timeout_min=600 (repeatable)")
+                        help="a submitit parameter for the slurm backend, e.g. --slurm slurm_partition=gpu"
+                             " --slurm timeout_min=600 (repeatable)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 

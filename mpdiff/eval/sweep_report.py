@@ -138,6 +138,14 @@ def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.1f}"
 
 
+def _marked(cells: dict[tuple[str, str], Cell], task: str, policy: str, bold: tuple[str, str]) -> str:
+    """A cell's mean ± std (%), between `bold` when it is the best on its task and underlined when second."""
+    c = cells[task, policy]
+    rank = _ranks(cells, task)[policy]
+    value = _pct(c.mean) + (f" ± {_pct(c.std)}" if c.std is not None else "")
+    return f"{bold[0]}{value}{bold[1]}" if rank == 1 else f"<u>{value}</u>" if rank == 2 else value
+
+
 def table1_markdown(cells: dict[tuple[str, str], Cell], tasks: list[str], policies: list[str]) -> str:
     """Markdown Table I: mean ± std (%) over seeds, best bold, second underlined, [95 % interval] and seeds."""
     lines = ["| policy | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
@@ -148,9 +156,7 @@ def table1_markdown(cells: dict[tuple[str, str], Cell], tasks: list[str], polici
             if c is None:
                 out.append("-")
                 continue
-            rank = _ranks(cells, t)[p]
-            value = _pct(c.mean) + (f" ± {_pct(c.std)}" if c.std is not None else "")
-            value = f"**{value}**" if rank == 1 else f"<u>{value}</u>" if rank == 2 else value
+            value = _marked(cells, t, p, ("**", "**"))
             low, high = c.interval
             out.append(f"{value} [{_pct(low)}, {_pct(high)}] ({len(c.rows)})")
         lines.append(f"| {p} | " + " | ".join(out) + " |")
@@ -298,9 +304,7 @@ def _table1_html(cells: dict[tuple[str, str], Cell], tasks: list[str], policies:
             if c is None:
                 tds.append("<td>-</td>")
                 continue
-            rank = _ranks(cells, t)[p]
-            value = _pct(c.mean) + (f" ± {_pct(c.std)}" if c.std is not None else "")
-            value = f"<b>{value}</b>" if rank == 1 else f"<u>{value}</u>" if rank == 2 else value
+            value = _marked(cells, t, p, ("<b>", "</b>"))
             low, high = c.interval
             seeds = " ".join(_link(out, r.run, f"s{r.seed}: {r.successes}/{r.episodes}") for r in c.rows)
             tds.append(f"<td>{value}<br><small>95 % CI {_pct(low)}-{_pct(high)}<br>{seeds}</small></td>")
