@@ -247,6 +247,9 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
                "  mpdiff report bench/cpu --out docs/results/cpu")
     rep.add_argument("dir", metavar="RUN_OR_SWEEP_DIR", help="a run directory, a folder of them, a sweep or a bench")
     rep.add_argument("--out", default=None, metavar="DIR", help="report folder (default: DIR/report)")
+    rep.add_argument("--readme", default=None, metavar="FILE",
+                     help="for a sweep: also write Table I and where MPD wins, ties or loses into FILE, between its"
+                          " <!-- results:begin --> and <!-- results:end --> lines")
 
 
 def _add_quickstart(sub: argparse._SubParsersAction) -> None:
@@ -532,7 +535,12 @@ def _cmd_report(args: argparse.Namespace, extra: list[str]) -> int:
     if extra:
         raise InputError(f"unrecognized arguments: {' '.join(extra)}")
     root, out = Path(args.dir), Path(args.out) if args.out else None
-    page = write_sweep_report(root, out) if root.is_dir() and is_sweep(root) else write_report(root, out)
+    if root.is_dir() and is_sweep(root):
+        page = write_sweep_report(root, out, args.readme)
+    elif args.readme:
+        raise InputError(f"--readme: {root} is not a sweep (no RUN/sweep.json below it)")
+    else:
+        page = write_report(root, out)
     print(f"report -> {page}")
     return 0
 

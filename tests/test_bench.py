@@ -41,8 +41,15 @@ def test_a_sweep_report_pools_seeds_ranks_policies_and_plots_data_efficiency(tmp
     fake_run(root / "table", "rt", "mpd", None, 0, {"best": 10, "last": 10}, latency=20.0)
     for n, s in [(30, 3), (60, 7)]:
         fake_run(root / "data_efficiency", "btm", "mpd", n, 0, {"best": s, "last": s})
-    assert main(["report", str(root)]) == 0
+    readme = tmp_path / "README.md"
+    readme.write_text("# x\n\n<!-- results:begin -->\nold\n<!-- results:end -->\n\nafter\n")
+    assert main(["report", str(root), "--readme", str(readme)]) == 0
     out = root / "report"
+    text = readme.read_text()
+    assert "old" not in text and text.endswith("<!-- results:end -->\n\nafter\n") and "| mpd | **75.0" in text
+    # MPD 15/20 [53-89 %] against DP-C 10/20 [30-70 %]: the intervals overlap, a tie; RT has no baseline
+    assert "btm: mpd ties against dp_c (+25.0 points)" in text and "rt: mpd" not in text
+    assert "(bench/report/table1_best.md)" in text
     rows = {(r["task"], r["policy"]): r for r in csv.DictReader((out / "table1_best.csv").open())}
     mpd = rows["btm", "mpd"]  # the nall runs only: the data-efficiency runs are not Table I's
     assert int(mpd["seeds"]) == 2 and int(mpd["successes"]) == 15 and int(mpd["episodes"]) == 20
@@ -104,3 +111,17 @@ def test_bench_usage_errors_exit_2(capsys) -> None:
     assert main(["bench", "--data", "oa"]) == 2
     assert "--data: expected TASK=DIR" in capsys.readouterr().err
     assert main(["bench", "--profile", "huge"]) == 2
+
+
+def test_verdicts_say_where_mpd_wins_ties_or_loses(tmp_path: Path) -> None:
+    from mpdiff.eval.sweep_report import collect, table_cells, verdicts
+
+    for task, mpd, others in [("btm", 95, {"dp_c": 60, "beso": 10}), ("rt", 40, {"dp_c": 90}),
+                              ("glt", 70, {"dp_t": 75})]:
+        fake_run(tmp_path, task, "mpd", None, 0, {"best": mpd}, episodes=100)
+        for policy, successes in others.items():
+            fake_run(tmp_path, task, policy, None, 0, {"best": successes}, episodes=100)
+    said = verdicts(table_cells(collect(tmp_path), "best"), ["btm", "rt", "glt"])
+    assert said == {"btm": "btm: mpd wins against dp_c (+35.0 points)",  # against the best other, not BESO
+                    "rt": "rt: mpd loses against dp_c (-50.0 points)",
+                    "glt": "glt: mpd ties against dp_t (-5.0 points)"}
