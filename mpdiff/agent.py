@@ -88,10 +88,9 @@ class Agent:
         """
         return self.act_batch([history], dt_out=dt_out, generator=generator)[0]
 
-    def act_batch(self, histories: list[dict[str, np.ndarray]], *, dt_out: float | None = None,
-                  generator: torch.Generator | None = None) -> np.ndarray:
-        """`act` for several histories (e.g. one per environment) in one batched policy call: (B, t_pred, D),
-        or (B, K', D) at dt_out spacing, raw units."""
+    def inputs(self, histories: list[dict[str, np.ndarray]]) -> tuple[torch.Tensor, ...]:
+        """The policy's normalised inputs for raw histories (see `act`): obs (B, t_obs, O), init_pos (B, D) and
+        init_vel (B, D) (the previous commanded action and its velocity), and the frames (or None)."""
         if not histories:
             raise ValueError("histories must hold at least one history")
         obs, pos, vel = [], [], []
@@ -103,8 +102,14 @@ class Agent:
             pos.append(action[-2])
             vel.append(action_vel[-2])
         to = lambda x: torch.as_tensor(np.stack(x), dtype=torch.float32, device=self.device)  # noqa: E731
-        chunk = self.policy.predict(to(obs), to(pos), to(vel), images=self._frames(histories), dt_out=dt_out,
-                                    generator=generator)
+        return to(obs), to(pos), to(vel), self._frames(histories)
+
+    def act_batch(self, histories: list[dict[str, np.ndarray]], *, dt_out: float | None = None,
+                  generator: torch.Generator | None = None) -> np.ndarray:
+        """`act` for several histories (e.g. one per environment) in one batched policy call: (B, t_pred, D),
+        or (B, K', D) at dt_out spacing, raw units."""
+        obs, pos, vel, images = self.inputs(histories)
+        chunk = self.policy.predict(obs, pos, vel, images=images, dt_out=dt_out, generator=generator)
         shape = np.asarray(histories[0][self.spec.action_key]).shape[1:]
         raw = self.normalizer.denormalize(self.spec.action_key, chunk.cpu().double().numpy())
         return raw.reshape(*raw.shape[:2], *shape)

@@ -30,7 +30,7 @@ from mpdiff.nets.encoders import make_encoder
 from mpdiff.nets.mlp import FiLMMLP, MLPConfig
 from mpdiff.nets.transformer import CausalTransformer, TransformerConfig
 from mpdiff.nets.unet1d import UNetConfig, UNetReadout
-from mpdiff.policies.base import Policy, PolicyConfig
+from mpdiff.policies.base import Policy, PolicyConfig, _eval_mode
 from mpdiff.prodmp import ProDMP
 
 
@@ -140,6 +140,12 @@ class MPDPolicy(Policy):
 
     def _sample(self, state: Tensor, init_pos: Tensor, init_vel: Tensor, times: Tensor | None,
                 generator: torch.Generator | None) -> Tensor:
+        chunk, params = self._sample_params(state, init_pos, init_vel, generator)
+        return chunk if times is None else self.prodmp.decode(params, init_pos, init_vel, times=times)
+
+    def _sample_params(self, state: Tensor, init_pos: Tensor, init_vel: Tensor,
+                       generator: torch.Generator | None) -> tuple[Tensor, Tensor]:
+        """The sampled chunk (B, t_pred, D) and its ProDMP parameters (B, P)."""
         c = self.config
         levels, c_noise = self.diffusion.levels(state.dtype)
         conds = conditions_by_level(self.net, levels, c_noise, self._state(state, init_pos, init_vel))
@@ -151,7 +157,13 @@ class MPDPolicy(Policy):
             return chunk
 
         chunk = self.diffusion.sample(denoise, (state.shape[0], c.t_pred, c.action_dim), state, generator)
-        if times is None:
-            return chunk
         # The schedule ends at sigma = 0, where every sampler returns the last denoised estimate: that ProDMP.
-        return self.prodmp.decode(final_params, init_pos, init_vel, times=times)
+        return chunk, final_params
+
+    def predict_params(self, obs: Tensor, init_pos: Tensor, init_vel: Tensor, *,
+                       images: dict[str, Tensor] | None = None, generator: torch.Generator | None = None) -> Tensor:
+        """The ProDMP parameters (B, P) of the chunk `predict` would return for the same noise; decode them
+        with `self.prodmp` from any start state, at any times (mpdiff.deploy re-plans from the commanded state)."""
+        self._check_inputs(obs, init_pos, init_vel, images)
+        with torch.inference_mode(), _eval_mode(self):
+            return self._sample_params(self.encode(obs, images), init_pos, init_vel, generator)[1]

@@ -1,0 +1,218 @@
+"""Streaming setpoints from a trained agent: `Controller` plans the next chunk in the background and hands over
+without a jump.
+
+A robot's controller asks for a setpoint every millisecond while the policy needs tens of milliseconds per chunk.
+`Controller.setpoint(t)` answers from the current plan; a planning thread (or the caller, with `replan(now)` on a
+simulated clock) takes the latest observations, picks the switch time t_s = now + the expected inference time,
+reads the commanded state (pos, vel) of the current plan at t_s and asks the policy for a chunk that starts there:
+
+- MPD: the ProDMP starts at (pos, vel) by construction, so position and velocity are continuous at every join.
+  When the plan arrives after t_s (a deadline miss, counted) the same ProDMP parameters are re-decoded from the
+  commanded state at the moment it arrives, so even a late plan joins without a jump.
+- The baselines' chunks (actions at the control rate) are interpolated linearly from the commanded position at
+  the switch time through their actions; their velocity jumps at the joins, and `joins` measures by how much.
+
+Times are seconds on the controller's clock; positions and velocities are the agent's raw action units (per
+second for velocities). A chunk's action k is aligned to t_s + k dt.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from mpdiff.agent import Agent
+
+
+class Plan:
+    """Setpoints of one chunk from its start time t0: `at(t)` -> (pos (D,), vel (D,)), held after its end."""
+
+    t0: float
+    late: bool = False  # arrived after its switch time (a deadline miss)
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+
+class HoldPlan(Plan):
+    """Stay at `pos` (before the first chunk)."""
+
+    def __init__(self, pos: np.ndarray, t0: float = 0.0) -> None:
+        self.pos, self.t0 = np.asarray(pos, np.float64), t0
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        return self.pos.copy(), np.zeros_like(self.pos)
+
+
+class ProDMPPlan(Plan):
+    """An MPD chunk: ProDMP parameters (P,) (normalised units) started at t0 from the raw (pos, vel), decoded
+    exactly at any time; `offset` and `scale` map the ProDMP's normalised units to raw ones."""
+
+    def __init__(self, prodmp, params: np.ndarray, t0: float, pos: np.ndarray, vel: np.ndarray,  # noqa: ANN001
+                 offset: np.ndarray, scale: np.ndarray) -> None:
+        self.prodmp, self.params, self.t0 = prodmp, np.asarray(params, np.float64), t0
+        self.offset, self.scale = np.asarray(offset, np.float64), np.asarray(scale, np.float64)
+        self.horizon = 6 * prodmp.tau  # where the basis is defined; held beyond
+        # z per DoF: [w_1 .. w_N, g, y0, v0] (ProDMP.basis's layout)
+        self.z = np.concatenate([self.params.reshape(prodmp.num_dof, -1), ((pos - self.offset) / self.scale)[:, None],
+                                 (vel / self.scale)[:, None]], axis=1)
+
+    def restarted(self, t: float, pos: np.ndarray, vel: np.ndarray) -> ProDMPPlan:
+        """The same parameters started at t from (pos, vel)."""
+        return ProDMPPlan(self.prodmp, self.params, t, pos, vel, self.offset, self.scale)
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        s = min(max(t - self.t0, 0.0), self.horizon)
+        pos_basis, vel_basis = self.prodmp.basis(np.array([s]))
+        vel = self.z @ vel_basis[0] if t - self.t0 < self.horizon else np.zeros(len(self.z))
+        return self.z @ pos_basis[0] * self.scale + self.offset, vel * self.scale
+
+
+class LinearPlan(Plan):
+    """A baseline's chunk: straight lines from `pos` at t0 through its actions at t0 + dt, t0 + 2 dt, ..."""
+
+    def __init__(self, chunk: np.ndarray, t0: float, dt: float, pos: np.ndarray) -> None:
+        self.knots = np.concatenate([np.asarray(pos, np.float64)[None], np.asarray(chunk, np.float64)])
+        self.t0, self.dt = t0, dt
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        u = (t - self.t0) / self.dt
+        if u >= len(self.knots) - 1:
+            return self.knots[-1].copy(), np.zeros(self.knots.shape[1])
+        k = max(int(np.floor(u)), 0)
+        frac = min(max(u - k, 0.0), 1.0)
+        slope = (self.knots[k + 1] - self.knots[k]) / self.dt
+        return self.knots[k] + frac * self.dt * slope, slope
+
+
+@dataclass
+class Join:
+    """A hand-over from one plan to the next: the switch time and the jumps there (raw units, per second)."""
+
+    t: float
+    pos_jump: float  # max over DoF of |new pos - old pos| at t
+    vel_jump: float  # max over DoF of |new vel - old vel| at t
+    late: bool  # the plan arrived after its switch time (a deadline miss)
+
+
+class Controller:
+    """Setpoints at any rate from an agent, re-planned every `replan_every_s` (default: t_act control steps).
+
+    `observe(obs)` once per control step (dt of the task) with the task's observation dict; `setpoint(t)` at the
+    controller's rate; `start()` runs the planning thread (stop with `stop()`), or call `replan(now)` yourself
+    on a simulated clock. Thread-safe. `misses` counts plans that arrived after their switch time."""
+
+    def __init__(self, agent: Agent, start_pos: np.ndarray, *, rate_hz: float = 1000.0,
+                 replan_every_s: float | None = None, latency_s: float = 0.0,
+                 clock: Callable[[], float] = time.monotonic, seed: int = 0) -> None:
+        c = agent.policy.config
+        self.agent, self.rate_hz, self.clock = agent, rate_hz, clock
+        self.replan_every_s = replan_every_s if replan_every_s is not None else c.t_act * c.dt
+        self.lock = threading.Lock()
+        self.plan: Plan = HoldPlan(start_pos)
+        self.pending: Plan | None = None
+        self.rows: list[dict[str, np.ndarray]] = []  # observations, oldest first, with the commanded action
+        self.latency_s = latency_s  # expected inference time: the given one, then the largest measured
+        self.misses, self.joins = 0, []
+        self.generator = torch.Generator(device=agent.device).manual_seed(seed)
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+
+    # -- the control loop's side ----------------------------------------------------------------------------------
+
+    def setpoint(self, t: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The commanded (pos, vel) at time t (default: now), switching to a waiting plan once its time comes."""
+        t = self.clock() if t is None else t
+        with self.lock:
+            if self.pending is not None and t >= self.pending.t0:
+                self._switch(self.pending)
+            return self.plan.at(t)
+
+    def observe(self, obs: dict[str, np.ndarray], t: float | None = None) -> None:
+        """Record the observation of the control step at time t (default: now); the previous step's commanded
+        action is the setpoint at t."""
+        t = self.clock() if t is None else t
+        pos, _ = self.setpoint(t)
+        key = self.agent.spec.action_key
+        with self.lock:
+            if self.rows:
+                self.rows[-1][key] = pos
+            self.rows.append({**{k: np.asarray(v) for k, v in obs.items()}, key: np.full_like(pos, np.nan)})
+            if len(self.rows) == 1:  # the history starts at rest: t_obs copies, as the rollouts' resets
+                self.rows = [dict(self.rows[0], **{key: pos}) for _ in range(self.agent.t_obs)] + self.rows
+            del self.rows[: -(self.agent.t_obs + 1)]
+
+    # -- planning ---------------------------------------------------------------------------------------------------
+
+    def replan(self, now: float | None = None, latency_s: float | None = None) -> None:
+        """Plan the next chunk from the latest observations. With a simulated clock pass `now` and the inference
+        time to simulate (`latency_s`); otherwise the clock is read before and after the policy call."""
+        with self.lock:
+            if len(self.rows) < self.agent.t_obs + 1:
+                return
+            history = {k: np.stack([r[k] for r in self.rows]) for k in self.rows[0]}
+        start = self.clock() if now is None else now
+        t_switch = start + self.latency_s
+        with self.lock:
+            pos, vel = (self.pending or self.plan).at(t_switch)
+        plan = self._plan(history, pos, vel, t_switch)
+        done = start + latency_s if latency_s is not None else self.clock()
+        self.latency_s = max(self.latency_s, done - start)
+        with self.lock:
+            plan.late = done > t_switch
+            if plan.late:  # take over where it arrives, from the commanded state there
+                current = self.pending if self.pending is not None and done >= self.pending.t0 else self.plan
+                pos, vel = current.at(done)
+                plan = plan.restarted(done, pos, vel) if isinstance(plan, ProDMPPlan) else \
+                    LinearPlan(plan.knots[1:], done, plan.dt, pos)
+                plan.late = True
+            self.pending = plan
+
+    def _plan(self, history: dict[str, np.ndarray], pos: np.ndarray, vel: np.ndarray, t0: float) -> Plan:
+        """A chunk of the policy started at t0 from the commanded (pos, vel)."""
+        agent, key = self.agent, self.agent.spec.action_key
+        obs, _, _, images = agent.inputs([history])
+        norm = agent.normalizer
+        dev = agent.device
+        init_pos = torch.as_tensor(norm.normalize(key, pos[None]), dtype=torch.float32, device=dev)
+        init_vel = torch.as_tensor((vel / norm.scale[key])[None], dtype=torch.float32, device=dev)
+        if hasattr(agent.policy, "predict_params"):
+            params = agent.policy.predict_params(obs, init_pos, init_vel, images=images, generator=self.generator)
+            return ProDMPPlan(agent.policy.prodmp, params[0].double().cpu().numpy(), t0, pos, vel,
+                              norm.offset[key], norm.scale[key])
+        chunk = agent.policy.predict(obs, init_pos, init_vel, images=images, generator=self.generator)
+        raw = norm.denormalize(key, chunk[0].double().cpu().numpy())
+        return LinearPlan(raw, t0, agent.policy.config.dt, pos)
+
+    def _switch(self, plan: Plan) -> None:
+        old_pos, old_vel = self.plan.at(plan.t0)
+        new_pos, new_vel = plan.at(plan.t0)
+        self.joins.append(Join(plan.t0, float(np.abs(new_pos - old_pos).max()), float(np.abs(new_vel - old_vel).max()),
+                               plan.late))
+        self.misses += plan.late
+        self.plan, self.pending = plan, None
+
+    # -- the planning thread ----------------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Plan every replan_every_s in a background thread."""
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._loop, name="mpdiff-planner", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+
+    def _loop(self) -> None:
+        next_t = self.clock()
+        while not self._stop.is_set():
+            self.replan()
+            next_t += self.replan_every_s
+            self._stop.wait(max(0.0, next_t - self.clock()))

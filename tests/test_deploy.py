@@ -1,0 +1,87 @@
+"""mpdiff.deploy.Controller on a simulated clock: MPD's setpoint stream is C1-continuous at every join, also when
+a plan arrives late; the baselines' joins are measured; and a short real-time run with the planning thread."""
+
+import time
+
+import numpy as np
+import pytest
+import torch
+
+import mpdiff
+from mpdiff.agent import Agent
+from mpdiff.data.normalize import Normalizer
+from mpdiff.data.spec import DatasetSpec
+from mpdiff.deploy import Controller
+
+SCALE = np.array([0.5, 2.0])  # raw action = 0.5 / 2.0 x normalised + offset
+OFFSET = np.array([1.0, -3.0])
+
+
+def agent(name: str) -> Agent:
+    torch.manual_seed(0)
+    policy = mpdiff.make_policy(name, obs_dim=2, action_dim=2, preset="tiny", overrides={"t_act": 6})
+    norm = Normalizer("minmax", {"pos": np.zeros(2), "action": OFFSET}, {"pos": np.ones(2), "action": SCALE})
+    return Agent(policy, norm, DatasetSpec(dt=0.1, obs_keys=("pos",)))
+
+
+def run(ctrl: Controller, seconds: float, latency_s, replan_every: int = 600) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
+    """1 kHz setpoints, an observation every 100 ms, a plan every `replan_every` ms taking latency_s(i) s."""
+    pos, vel, plans = [], [], 0
+    for k in range(int(seconds * 1000)):
+        t = k / 1000
+        if k % 100 == 0:
+            ctrl.observe({"pos": np.array([np.sin(t), np.cos(t)])}, t)
+        if k % replan_every == 0:
+            ctrl.replan(now=t, latency_s=latency_s(plans))
+            plans += 1
+        p, v = ctrl.setpoint(t)
+        pos.append(p)
+        vel.append(v)
+    return np.array(pos), np.array(vel)
+
+
+def test_mpd_joins_are_c1_continuous_even_when_a_plan_is_late() -> None:
+    latencies = [0.02, 0.02, 0.02, 0.05, 0.02, 0.02, 0.02]  # the 4th plan takes longer than the expected 20 ms
+    ctrl = Controller(agent("mpd"), start_pos=OFFSET, latency_s=0.02, clock=lambda: 0.0)
+    pos, vel = run(ctrl, 4.0, lambda i: latencies[i])
+    assert len(ctrl.joins) == 7 and ctrl.misses == 1 and [j.late for j in ctrl.joins].count(True) == 1
+    for j in ctrl.joins:  # normalised units
+        assert j.pos_jump / SCALE.min() < 1e-6 and j.vel_jump / SCALE.min() < 1e-4, j
+    # the stream itself: 1 ms steps of the position agree with the commanded velocity everywhere, joins included
+    step = np.diff(pos, axis=0) / 1e-3
+    mid = 0.5 * (vel[1:] + vel[:-1])
+    assert np.abs(step - mid).max() / SCALE.min() < 0.05
+    assert np.abs(vel).max() > 0.1  # and it moves
+
+
+@pytest.mark.parametrize("name", ["beso", "dp_t", "dp_c"])
+def test_baseline_joins_are_measured(name: str) -> None:
+    ctrl = Controller(agent(name), start_pos=OFFSET, latency_s=0.02, clock=lambda: 0.0)
+    run(ctrl, 2.5, lambda i: 0.02)
+    assert len(ctrl.joins) == 5 and ctrl.misses == 0
+    assert max(j.pos_jump for j in ctrl.joins) < 1e-9  # linear from the commanded position: no position jump
+    assert max(j.vel_jump for j in ctrl.joins) > 0  # but the velocity jumps, by this much
+
+
+def test_the_planning_thread_never_blocks_the_1khz_stream() -> None:
+    ctrl = Controller(agent("mpd"), start_pos=OFFSET, replan_every_s=0.3)
+    plan = ctrl._plan
+    ctrl._plan = lambda *a: (time.sleep(0.15), plan(*a))[1]  # a slow policy: 150 ms per chunk
+    ctrl.observe({"pos": np.zeros(2)})
+    ctrl.start()
+    try:
+        start, k, longest = time.monotonic(), 0, 0.0
+        while time.monotonic() - start < 1.5:
+            t = time.monotonic()
+            if k % 100 == 0:
+                ctrl.observe({"pos": np.zeros(2)}, t)
+            pos, vel = ctrl.setpoint(t)
+            assert np.isfinite(pos).all() and np.isfinite(vel).all()
+            longest = max(longest, time.monotonic() - t)
+            k += 1
+            time.sleep(max(0.0, start + k * 1e-3 - time.monotonic()))
+    finally:
+        ctrl.stop()
+    assert longest < 0.1  # a setpoint never waits for the 150 ms planner
+    assert len(ctrl.joins) >= 3 and ctrl.misses >= 1  # the first plan is late (no latency known yet), counted
+    assert all(j.pos_jump / SCALE.min() < 1e-6 and j.vel_jump / SCALE.min() < 1e-4 for j in ctrl.joins)
