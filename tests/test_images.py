@@ -111,7 +111,9 @@ def test_demos_with_images_train_and_evaluate_a_camera_policy_through_the_cli(tm
     frames = np.load(data / "demo_0000" / "rgb.npz")["arr_0"]
     capsys.readouterr()
     assert main(["info", str(data)]) == 0
-    assert "cameras rgb (train --obs rgb)" in capsys.readouterr().out  # the description names the camera
+    text = capsys.readouterr().out
+    assert "cameras rgb (train --obs rgb)" in text  # the description names the camera
+    assert "camera rgb: frames of 256 x 256 x 3" in text and "\nrgb " not in text  # not summed up as an array
     assert frames.dtype == np.uint8 and frames.shape[1:] == (256, 256, 3) and frames.std() > 1
     assert main(["train", "--data", str(data), "--task", "btm", "--obs", "rgb", "--policy", "mpd", "--preset",
                  "tiny", "--steps", "3", "--out", str(run), "--no-progress", "--train.val_every=3"]) == 0

@@ -6,15 +6,19 @@ from pathlib import Path
 
 import numpy as np
 
-from mpdiff.data.demos import load_demos
+from mpdiff.data.demos import demo_folders, load_demos
 from mpdiff.data.spec import load_spec
 from mpdiff.errors import InputError
 
 
 def dataset_summary(root: Path, task: str | None, t_obs: int, t_pred: int) -> dict:
     """Demonstration count and lengths, every key's shape, dtype and range, and the window count."""
-    demos = load_demos(root)  # every key, so that a broken file anywhere is reported
     spec = load_spec(root, task) if task is not None or (Path(root) / "dataset.yaml").exists() else None
+    # every key, so that a broken file anywhere is reported; camera frames are read lazily, never summed up
+    cameras = tuple(spec.image_keys) if spec is not None and spec.image_keys else ()
+    if not cameras and any((f / "rgb.npz").exists() or (f / "rgb").is_dir() for f in demo_folders(root)[:1]):
+        cameras = ("rgb",)  # what `mpdiff demos --images` records
+    demos = load_demos(root, image_keys=cameras)
     lengths = np.array([len(d) for d in demos])
     window = t_obs + t_pred - 1
     keys = {}
@@ -31,6 +35,7 @@ def dataset_summary(root: Path, task: str | None, t_obs: int, t_pred: int) -> di
         "keys": keys, "t_obs": t_obs, "t_pred": t_pred, "window": window,
         "windows": int(np.clip(lengths - window + 1, 0, None).sum()),
         "too_short": [d.path.name for d in demos if len(d) < window],
+        "cameras": {k: list(demos[0].images[k][0].shape) for k in cameras},
         "spec": None if spec is None else {"dt": spec.dt, "obs_keys": list(spec.obs_keys),
                                            "action_key": spec.action_key, "normalization": spec.normalization,
                                            "image_keys": list(spec.image_keys)},
@@ -51,6 +56,8 @@ def format_summary(s: dict) -> str:
         lines.append("description: none (add a dataset.yaml or pass --task)")
     lines.append(f"windows of t_obs + t_pred - 1 = {s['window']} steps: {s['windows']}"
                  + (f" ({len(s['too_short'])} demonstrations too short)" if s["too_short"] else ""))
+    for key, shape in s.get("cameras", {}).items():
+        lines.append(f"camera {key}: frames of {' x '.join(map(str, shape))} (H x W x C), one per step")
     lines.append(f"{'key':<18} {'shape':<10} {'dtype':<8} range per feature")
     for key, k in s["keys"].items():
         ranges = ", ".join(f"[{lo:.4g}, {hi:.4g}]" for lo, hi in list(zip(k["min"], k["max"], strict=True))[:4])
