@@ -1,0 +1,85 @@
+"""Chunk joins of the 1 kHz setpoint stream (issue 22): each run's agent drives `mpdiff.deploy.Controller` on a
+simulated clock while the observations of recorded demonstrations arrive at the task's rate.
+
+    OMP_NUM_THREADS=1 python benchmarks/controller.py RUN [RUN ...] --data DIR [--demos 5] [--rate 1000]
+
+Every plan takes as long as its policy call really took (timed here, one thread), so a slow policy misses its
+switch time; the stream is sampled at --rate. Prints per run: joins, deadline misses, the largest position and
+velocity jumps at a join (normalised action units, and per second), and the mean |jerk| of the stream (third
+finite difference, normalised units per s^3) at the joins (within 5 ms) and elsewhere. Open loop: the
+observations are the demonstrations', not the consequences of the setpoints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+import mpdiff
+from mpdiff.data.demos import load_demos
+from mpdiff.deploy import Controller
+
+
+def stream(run: str, data: str, demos: int, rate: float) -> dict:
+    agent = mpdiff.load(run, checkpoint="last")
+    c, key = agent.policy.config, agent.spec.action_key
+    scale = agent.normalizer.scale[key].astype(np.float64)
+    out = {"joins": 0, "misses": 0, "pos_jump": 0.0, "vel_jump": 0.0, "jerk_join": [], "jerk_else": [],
+           "plan_ms": []}
+    for demo in load_demos(data, agent.spec.stored_keys, agent.spec.image_keys, demos):
+        clock = [0.0]
+        ctrl = Controller(agent, start_pos=demo.arrays[key][0], rate_hz=rate, clock=lambda: clock[0])  # noqa: B023
+        plan = ctrl._plan
+
+        def timed(*args, plan=plan):  # noqa: ANN001, ANN202
+            start = time.perf_counter()
+            result = plan(*args)
+            elapsed = time.perf_counter() - start
+            out["plan_ms"].append(1000 * elapsed)
+            clock[0] += elapsed  # the simulated clock runs on while the policy computes  # noqa: B023
+            return result
+
+        ctrl._plan = timed
+        steps, per_step = len(demo), round(c.dt * rate)
+        positions = []
+        for k in range(steps * per_step):
+            t = clock[0] = k / rate
+            if k % per_step == 0:
+                ctrl.observe({name: demo.arrays[name][k // per_step] for name in agent.spec.stored_keys
+                              if name != key}, t)
+                if (k // per_step) % c.t_act == 0:
+                    ctrl.replan()
+            positions.append(ctrl.setpoint(t)[0] / scale)
+        x = np.array(positions)
+        jerk = np.abs(np.diff(x, 3, axis=0)).max(axis=1) * rate**3
+        near = np.zeros(len(jerk), bool)
+        for j in ctrl.joins:
+            i = int(round(j.t * rate))
+            near[max(0, i - 5): i + 5] = True
+        out["joins"] += len(ctrl.joins)
+        out["misses"] += ctrl.misses
+        out["pos_jump"] = max(out["pos_jump"], *(j.pos_jump / scale.min() for j in ctrl.joins))
+        out["vel_jump"] = max(out["vel_jump"], *(j.vel_jump / scale.min() for j in ctrl.joins))
+        out["jerk_join"] += jerk[near].tolist()
+        out["jerk_else"] += jerk[~near].tolist()
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", nargs="+")
+    parser.add_argument("--data", required=True)
+    parser.add_argument("--demos", type=int, default=5)
+    parser.add_argument("--rate", type=float, default=1000.0)
+    args = parser.parse_args()
+    for run in args.runs:
+        r = stream(run, args.data, args.demos, args.rate)
+        print(f"{run}: {r['joins']} joins, {r['misses']} late; largest jump at a join: position {r['pos_jump']:.2e},"
+              f" velocity {r['vel_jump']:.2e} /s; mean |jerk| near joins {np.mean(r['jerk_join']):.3g}, elsewhere "
+              f"{np.mean(r['jerk_else']):.3g} /s^3; plan median {np.median(r['plan_ms']):.1f} ms", flush=True)
+
+
+if __name__ == "__main__":
+    main()
