@@ -150,8 +150,9 @@ class Controller:
     # -- planning ---------------------------------------------------------------------------------------------------
 
     def replan(self, now: float | None = None, latency_s: float | None = None) -> None:
-        """Plan the next chunk from the latest observations. With a simulated clock pass `now` and the inference
-        time to simulate (`latency_s`); otherwise the clock is read before and after the policy call."""
+        """Plan the next chunk from the latest observations. On a simulated clock pass `now` and the inference
+        time to simulate (`latency_s`; None: the policy call's real duration); otherwise the clock is read
+        before and after the policy call."""
         with self.lock:
             if len(self.rows) < self.agent.t_obs + 1:
                 return
@@ -160,7 +161,10 @@ class Controller:
         t_switch = start + self.latency_s
         with self.lock:
             pos, vel = (self.pending or self.plan).at(t_switch)
+        began = time.perf_counter()
         plan = self._plan(history, pos, vel, t_switch)
+        if latency_s is None and now is not None:
+            latency_s = time.perf_counter() - began
         done = start + latency_s if latency_s is not None else self.clock()
         self.latency_s = max(self.latency_s, done - start)
         with self.lock:

@@ -85,3 +85,23 @@ def test_the_planning_thread_never_blocks_the_1khz_stream() -> None:
     assert longest < 0.1  # a setpoint never waits for the 150 ms planner
     assert len(ctrl.joins) >= 3 and ctrl.misses >= 1  # the first plan is late (no latency known yet), counted
     assert all(j.pos_jump / SCALE.min() < 1e-6 and j.vel_jump / SCALE.min() < 1e-4 for j in ctrl.joins)
+
+
+def test_a_rollout_through_the_controller_executes_its_stream() -> None:
+    """A rollout through the controller (`mpdiff eval --controller`) on a short BTM episode runs to its end,
+    executes the controller's 50 Hz stream, and counts the first plan (no latency known yet) as late. The
+    continuity of the stream is the controller's (the tests above)."""
+    from envfactories import short_env
+
+    from mpdiff.eval.rollout import RolloutConfig, rollout
+
+    a = agent("mpd")
+    a.spec = DatasetSpec(dt=0.1, obs_keys=("left_pd_state",))
+    a.policy = mpdiff.make_policy("mpd", obs_dim=2, action_dim=4, preset="tiny", overrides={"t_act": 3}).eval()
+    a.normalizer = Normalizer("minmax", {"left_pd_state": np.zeros(2), "action": np.zeros(4)},
+                              {"left_pd_state": np.ones(2), "action": np.full(4, 20.0)})
+    cfg = RolloutConfig(task="btm", episodes=1, workers=1, control_hz=50, controller=True)
+    (ep,) = rollout(a, cfg, progress=False, make_env=short_env)
+    assert ep.failure is None and ep.late_plans >= 1 and ep.chunks >= 2
+    stream = np.concatenate(ep.stream)  # (steps x 5, 4) setpoints at 50 Hz
+    assert stream.shape == (1 + ep.steps * 5, 4) and np.isfinite(stream).all()  # the start, then 5 per step

@@ -129,7 +129,7 @@ def episode_records(episodes: list[Episode], view: TaskView, t_act: int, per_ste
     records, paths = [], {}
     for ep in episodes:
         record = {"index": ep.index, "seed": ep.seed, "success": ep.success, "failure": ep.failure,
-                  "steps": ep.steps, "chunks": ep.chunks}
+                  "steps": ep.steps, "chunks": ep.chunks, "late_plans": ep.late_plans}
         arrays = ep.arrays()
         if ep.steps >= 1:
             record |= view.results(ep.infos)
@@ -213,7 +213,8 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
         "task": cfg.task, "policy": config["policy_name"], "preset": config["preset"], "run": str(run_dir),
         "checkpoint": checkpoint, "training_steps": agent.step, "demos": demos, "seed": cfg.seed,
         "reset_seed": cfg.reset_seed, "episodes": len(records), "workers": cfg.workers, "t_act": t_act,
-        "control_hz": cfg.control_hz,
+        "control_hz": cfg.control_hz, "controller": cfg.controller,
+        "late_plans": sum(r["late_plans"] for r in records),
         "git_commit": commit, "git_dirty": dirty, "machine": machine_info(agent.device),
         "success_rate": rate, "success_interval": [low, high], "successes": successes,
         "failed_episodes": [{"index": r["index"], "reason": r["failure"]} for r in records if r["failure"]],

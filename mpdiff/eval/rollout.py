@@ -44,6 +44,7 @@ class RolloutConfig:
     control_hz: float | None = None  # execute the chunks at this setpoint rate (None: the control rate)
     videos: int = 0  # keep up to this many success and as many failure videos (0: render nothing)
     timeout_s: float = 120.0  # a worker silent this long for one chunk is restarted, its episode failed
+    controller: bool = False  # execute through mpdiff.deploy.Controller on a simulated clock (see _Loop)
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -69,6 +70,7 @@ class Episode:
     success: bool = False
     failure: str | None = None  # why the episode could not finish (worker crash, timeout, error)
     chunks: int = 0
+    late_plans: int = 0  # with the controller: plans that arrived after their switch time
 
     @property
     def steps(self) -> int:
@@ -89,6 +91,7 @@ class _Slot:
         self.worker, self.episode = worker, None
         self.obs: dict[str, np.ndarray] | None = None  # current observation (before the next action)
         self.history: dict[str, list] = {}
+        self.controller = None  # with RolloutConfig.controller: this episode's mpdiff.deploy.Controller
 
 
 def _history(slot: _Slot) -> dict[str, np.ndarray]:
@@ -217,17 +220,44 @@ class _Loop:
             slot.history |= {k: [frame] * self.keep for k in spec.image_keys}
             if frame is not None and self.cfg.videos:
                 slot.episode.frames.append(frame)
+            if self.cfg.controller:
+                from mpdiff.deploy import Controller
+
+                slot.controller = Controller(self.agent, start_pos=start, seed=self.cfg.seed + slot.episode.index)
+                slot.controller.observe(self._observation(obs, frame), 0.0)
             if self.per_step is not None:
                 slot.episode.stream.append(np.asarray(start, np.float64)[None])
 
+    def _observation(self, obs: dict, frame: np.ndarray | None) -> dict:
+        return {**obs, **{k: frame for k in self.agent.spec.image_keys}}
+
+    def _streamed(self, active: list[_Slot]) -> tuple[np.ndarray, np.ndarray | None]:
+        """With the controller: each slot re-plans at its episode's time (the simulated clock runs on by the
+        policy call's real duration), then the next t_act steps' setpoints are read from its stream."""
+        dt, per_step = self.view.dt, self.per_step or 1
+        chunks, paths = [], []
+        for slot in active:
+            ctrl, t = slot.controller, slot.episode.steps * dt
+            before = ctrl.misses
+            ctrl.replan(now=t)
+            times = t + dt / per_step * np.arange(1, self.t_act * per_step + 1)
+            dense = np.stack([ctrl.setpoint(u)[0] for u in times])
+            slot.episode.late_plans += ctrl.misses - before  # counted when a late plan takes over
+            chunks.append(dense[per_step - 1::per_step])
+            paths.append(dense)
+        return np.stack(chunks), (np.stack(paths) if self.per_step is not None else None)
+
     def advance(self, active: list[_Slot]) -> None:
-        """One batched prediction for the active slots, then t_act steps of each in its worker."""
-        histories = [_history(s) for s in active]
+        """One batched prediction for the active slots (or one plan each through the controller), then t_act
+        steps of each in its worker."""
         per_step, t_act = self.per_step, self.t_act
-        if per_step is None:
-            chunks, paths = self.agent.act_batch(histories, generator=self.generator), None
+        if self.cfg.controller:
+            chunks, paths = self._streamed(active)
+        elif per_step is None:
+            chunks, paths = self.agent.act_batch([_history(s) for s in active], generator=self.generator), None
         else:
-            dense = self.agent.act_batch(histories, dt_out=self.view.dt / per_step, generator=self.generator)
+            dense = self.agent.act_batch([_history(s) for s in active], dt_out=self.view.dt / per_step,
+                                         generator=self.generator)
             chunks, paths = dense[:, per_step - 1::per_step], dense
         if self.on_chunk is not None:
             self.on_chunk(self.workers)
@@ -244,6 +274,10 @@ class _Loop:
                 continue
             ended = _record(slot, reply[1], actions, steps, self.agent.spec, self.view, self.keep,
                             self.cfg.videos > 0)
+            if slot.controller is not None:
+                t = (slot.episode.steps - len(reply[1])) * self.view.dt
+                for j, (obs, _, _, frame) in enumerate(reply[1]):
+                    slot.controller.observe(self._observation(obs, frame), t + (j + 1) * self.view.dt)
             if ended or slot.episode.chunks >= self.max_chunks:
                 self.finish(slot)
 
