@@ -329,6 +329,25 @@ def _add_backend(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
+def _add_serve(sub: argparse._SubParsersAction) -> None:
+    sv = sub.add_parser(
+        "serve", formatter_class=_Formatter, help="serve a trained agent: observations in, setpoints out (ZeroMQ)",
+        description="Serve RUN_DIR's agent on a ZeroMQ socket (msgpack messages; the protocol is in"
+                    " mpdiff/serve.py): each client gets a controller that plans in the background and streams"
+                    " setpoints that join without a jump (MPD). Malformed requests get an error reply and a log"
+                    " line; the server keeps serving. Python clients: mpdiff.deploy.Client. Needs the serve extra.",
+        epilog="examples:\n  mpdiff serve runs/btm-mpd --port 5555\n"
+               "  python -c \"from mpdiff.deploy import Client; c = Client('tcp://127.0.0.1:5555'); print(c.stats())\"")
+    sv.add_argument("run", metavar="RUN_DIR", help="training run directory")
+    sv.add_argument("--port", type=_positive_int, default=5555, metavar="P", help="TCP port")
+    sv.add_argument("--host", default="127.0.0.1", metavar="HOST",
+                    help="interface to listen on (loopback; 0.0.0.0 opens it to the network)")
+    sv.add_argument("--checkpoint", default="best", choices=("best", "last"), help="best or last")
+    sv.add_argument("--rate-hz", type=float, default=1000.0, metavar="HZ", help="the controller's setpoint rate")
+    sv.add_argument("--device", default="cpu", metavar="DEV", help="cpu or cuda")
+    _add_threads(sv)
+
+
 def _add_bench(sub: argparse._SubParsersAction) -> None:
     from mpdiff.bench import DATA_EFFICIENCY_DEMOS, PAPER_TASKS, PROFILES
 
@@ -391,6 +410,7 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_quickstart(sub)
     _add_sweep(sub)
     _add_bench(sub)
+    _add_serve(sub)
     return parser
 
 
@@ -594,6 +614,28 @@ def _cmd_bench(args: argparse.Namespace, extra: list[str]) -> int:
     return 0
 
 
+def _cmd_serve(args: argparse.Namespace, extra: list[str]) -> int:
+    import logging
+    import signal
+
+    from mpdiff.agent import load
+    from mpdiff.runtime import resolve_device
+    from mpdiff.serve import Server
+
+    if extra:
+        raise InputError(f"unrecognized arguments: {' '.join(extra)}")
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    agent = load(args.run, checkpoint=args.checkpoint, device=resolve_device(args.device))
+    server = Server(agent, f"tcp://{args.host}:{args.port}", rate_hz=args.rate_hz)
+    print(f"serving {args.run} ({agent.policy.config.__class__.__name__}) on {server.address}; Ctrl-C stops",
+          flush=True)
+    for sig in (signal.SIGINT, signal.SIGTERM):  # stop between requests, not inside one
+        signal.signal(sig, lambda *_: server.close())
+    server.serve_forever()
+    print(f"stopped; {server.errors} malformed requests answered with an error")
+    return 0
+
+
 def _cmd_quickstart(args: argparse.Namespace, extra: list[str]) -> int:
     from mpdiff.quickstart import quickstart
 
@@ -607,7 +649,7 @@ def _cmd_quickstart(args: argparse.Namespace, extra: list[str]) -> int:
 
 COMMANDS = {"latency": _cmd_latency, "train": _cmd_train, "info": _cmd_info, "demos": _cmd_demos,
             "eval": _cmd_eval, "eval-demos": _cmd_eval_demos, "report": _cmd_report, "quickstart": _cmd_quickstart,
-            "sweep": _cmd_sweep, "bench": _cmd_bench}
+            "sweep": _cmd_sweep, "bench": _cmd_bench, "serve": _cmd_serve}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -220,3 +220,8 @@ class Controller:
             self.replan()
             next_t += self.replan_every_s
             self._stop.wait(max(0.0, next_t - self.clock()))
+
+
+from mpdiff.serve import Client, Server  # noqa: E402  (the socket side; pyzmq is imported on use)
+
+__all__ = ["Client", "Controller", "HoldPlan", "Join", "LinearPlan", "Plan", "ProDMPPlan", "Server"]

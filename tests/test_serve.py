@@ -1,0 +1,79 @@
+"""`mpdiff serve` on loopback: a client at 1 kHz, and malformed requests that each get an error reply while a
+well-behaved client keeps being served."""
+
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+from test_deploy import OFFSET, agent
+
+from mpdiff.deploy import Client, Server
+
+
+@pytest.fixture
+def server():
+    srv = Server(agent("mpd"), "tcp://127.0.0.1:*")  # a free port
+    thread = threading.Thread(target=srv.serve_forever, kwargs={"poll_ms": 20}, daemon=True)
+    thread.start()
+    yield srv
+    srv.close()
+    thread.join(timeout=5)
+
+
+def test_a_client_at_1khz_is_served_without_a_crash(server) -> None:
+    client = Client(server.address)
+    assert client.start(OFFSET)["action_dim"] == 2
+    start, k = time.monotonic(), 0
+    while time.monotonic() - start < 1.5:
+        if k % 100 == 0:
+            client.observe({"pos": np.zeros(2)})
+        pos, vel = client.setpoint()
+        assert pos.shape == (2,) and np.isfinite(vel).all()
+        k += 1
+        time.sleep(max(0.0, start + k * 1e-3 - time.monotonic()))
+    stats = client.stats()
+    report = client.latency_report()
+    client.close()
+    assert k > 500 and stats["joins"] >= 2
+    assert report["median_ms"] < 5  # a setpoint is answered from the current plan, not after planning
+
+
+BAD = [
+    b"\xc1",  # not msgpack (a reserved byte)
+    b"\x92\x01",  # truncated
+    msgpack.packb([1, 2]),  # not a map
+    msgpack.packb({"pos": [1.0, 2.0]}),  # no op
+    msgpack.packb({"op": 3}),  # op not a string
+    msgpack.packb({"op": "fly"}),  # unknown op
+    msgpack.packb({"op": "start"}),  # missing pos
+    msgpack.packb({"op": "start", "pos": [1.0, 2.0], "x": 1}),  # extra key
+    msgpack.packb({"op": "start", "pos": [1.0]}),  # wrong width
+    msgpack.packb({"op": "start", "pos": "12"}),  # not a list
+    msgpack.packb({"op": "start", "pos": [1.0, "a"]}),  # not numbers
+    msgpack.packb({"op": "start", "pos": [float("nan"), 1.0]}),  # NaN
+    msgpack.packb({"op": "start", "pos": [True, False]}),  # booleans are not numbers
+    msgpack.packb({"op": "start", "pos": [[1.0], [2.0]]}),  # nested
+    msgpack.packb({"op": "observe", "obs": {"pos": [0.0, 0.0]}}),  # before start (a fresh client)
+    msgpack.packb({"op": "setpoint", "t": 1.0}),  # extra key
+    msgpack.packb({"op": "observe", "obs": [0.0, 0.0]}),  # obs not a map
+    msgpack.packb({"op": "observe", "obs": {"velocity": [0.0, 0.0]}}),  # wrong key
+    msgpack.packb({"op": "observe", "obs": {"pos": [0.0, float("inf")]}}),  # inf
+    b"\x00" * (2 << 20),  # oversized
+]
+
+
+def test_malformed_requests_get_an_error_reply_and_the_server_keeps_serving(server) -> None:
+    good = Client(server.address)
+    good.start(OFFSET)
+    good.observe({"pos": np.zeros(2)})
+    for i, payload in enumerate(BAD):
+        bad = Client(server.address)  # a fresh client per request: the 'before start' case needs one
+        reply = bad.request(payload)
+        bad.close()
+        assert reply["ok"] is False and reply["error"], (i, reply)
+        pos, _ = good.setpoint()  # the well-behaved client is still served
+        assert np.isfinite(pos).all()
+    assert server.errors == len(BAD) == 20
+    good.close()
