@@ -2,6 +2,7 @@
 simulated clock while the observations of recorded demonstrations arrive at the task's rate.
 
     OMP_NUM_THREADS=1 python benchmarks/controller.py RUN [RUN ...] --data DIR [--demos 5] [--rate 1000]
+        [--plot FILE.png]
 
 Every plan takes as long as its policy call really took (timed here, one thread), so a slow policy misses its
 switch time; the stream is sampled at --rate. Prints per run: joins, deadline misses, the largest position and
@@ -27,7 +28,7 @@ def stream(run: str, data: str, demos: int, rate: float) -> dict:
     c, key = agent.policy.config, agent.spec.action_key
     scale = agent.normalizer.scale[key].astype(np.float64)
     out = {"joins": 0, "misses": 0, "pos_jump": 0.0, "vel_jump": 0.0, "jerk_join": [], "jerk_else": [],
-           "plan_ms": []}
+           "plan_ms": [], "first": None}
     for demo in load_demos(data, agent.spec.stored_keys, agent.spec.image_keys, demos):
         clock = [0.0]
         ctrl = Controller(agent, start_pos=demo.arrays[key][0], rate_hz=rate, clock=lambda: clock[0])  # noqa: B023
@@ -53,6 +54,8 @@ def stream(run: str, data: str, demos: int, rate: float) -> dict:
                     ctrl.replan()
             positions.append(ctrl.setpoint(t)[0] / scale)
         x = np.array(positions)
+        if out["first"] is None:  # the first demonstration's stream, for the plot
+            out["first"] = (x, [j.t for j in ctrl.joins])
         jerk = np.abs(np.diff(x, 3, axis=0)).max(axis=1) * rate**3
         near = np.zeros(len(jerk), bool)
         for j in ctrl.joins:
@@ -73,12 +76,43 @@ def main() -> None:
     parser.add_argument("--data", required=True)
     parser.add_argument("--demos", type=int, default=5)
     parser.add_argument("--rate", type=float, default=1000.0)
+    parser.add_argument("--plot", default=None, metavar="FILE.png",
+                        help="position and velocity of DoF 0 of each run's first stream, joins marked")
     args = parser.parse_args()
+    streams = {}
     for run in args.runs:
         r = stream(run, args.data, args.demos, args.rate)
+        streams[run] = r["first"]
         print(f"{run}: {r['joins']} joins, {r['misses']} late; largest jump at a join: position {r['pos_jump']:.2e},"
               f" velocity {r['vel_jump']:.2e} /s; mean |jerk| near joins {np.mean(r['jerk_join']):.3g}, elsewhere "
               f"{np.mean(r['jerk_else']):.3g} /s^3; plan median {np.median(r['plan_ms']):.1f} ms", flush=True)
+    if args.plot:
+        plot(streams, args.rate, args.plot)
+
+
+def plot(streams: dict, rate: float, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
+    for (run, (x, joins)), colour in zip(streams.items(), ("tab:blue", "tab:orange", "tab:green", "tab:red"),
+                                         strict=False):
+        t = np.arange(len(x)) / rate
+        name = "/".join(run.rstrip("/").split("/")[-2:])
+        axes[0].plot(t, x[:, 0], color=colour, lw=1, label=name)
+        axes[1].plot(t[1:], np.diff(x[:, 0]) * rate, color=colour, lw=1)
+        for j in joins:
+            axes[1].axvline(j, color=colour, lw=0.5, ls=":")
+    axes[0].set_ylabel("position, DoF 0 (normalised)")
+    axes[1].set_ylabel("velocity (1/s)")
+    axes[1].set_xlabel("time (s); dotted: chunk joins")
+    axes[0].legend(fontsize=8)
+    fig.suptitle("1 kHz setpoint stream through mpdiff.deploy.Controller")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    print(f"plot -> {path}")
 
 
 if __name__ == "__main__":
