@@ -2,7 +2,7 @@
 simulated clock while the observations of recorded demonstrations arrive at the task's rate.
 
     OMP_NUM_THREADS=1 python benchmarks/controller.py RUN [RUN ...] --data DIR [--demos 5] [--rate 1000]
-        [--plot FILE.png]
+        [--ensemble-m 0.01] [--plot FILE.png]
 
 Every plan takes as long as its policy call really took (timed here, one thread), so a slow policy misses its
 switch time; the stream is sampled at --rate. Prints per run: joins, deadline misses, the largest position and
@@ -23,7 +23,7 @@ from mpdiff.data.demos import load_demos
 from mpdiff.deploy import Controller
 
 
-def stream(run: str, data: str, demos: int, rate: float) -> dict:
+def stream(run: str, data: str, demos: int, rate: float, ensemble_m: float | None = None) -> dict:
     agent = mpdiff.load(run, checkpoint="last")
     c, key = agent.policy.config, agent.spec.action_key
     scale = agent.normalizer.scale[key].astype(np.float64)
@@ -31,7 +31,8 @@ def stream(run: str, data: str, demos: int, rate: float) -> dict:
            "plan_ms": [], "first": None}
     for demo in load_demos(data, agent.spec.stored_keys, agent.spec.image_keys, demos):
         clock = [0.0]
-        ctrl = Controller(agent, start_pos=demo.arrays[key][0], rate_hz=rate, clock=lambda: clock[0])  # noqa: B023
+        ctrl = Controller(agent, start_pos=demo.arrays[key][0], rate_hz=rate, clock=lambda: clock[0],  # noqa: B023
+                          ensemble_m=ensemble_m)
         plan = ctrl._plan
 
         def timed(*args, plan=plan):  # noqa: ANN001, ANN202
@@ -76,12 +77,14 @@ def main() -> None:
     parser.add_argument("--data", required=True)
     parser.add_argument("--demos", type=int, default=5)
     parser.add_argument("--rate", type=float, default=1000.0)
+    parser.add_argument("--ensemble-m", type=float, default=None, metavar="M",
+                        help="the baselines: ACT's temporal ensembling with weights exp(-M i)")
     parser.add_argument("--plot", default=None, metavar="FILE.png",
                         help="position and velocity of DoF 0 of each run's first stream, joins marked")
     args = parser.parse_args()
     streams = {}
     for run in args.runs:
-        r = stream(run, args.data, args.demos, args.rate)
+        r = stream(run, args.data, args.demos, args.rate, args.ensemble_m)
         streams[run] = r["first"]
         print(f"{run}: {r['joins']} joins, {r['misses']} late; largest jump at a join: position {r['pos_jump']:.2e},"
               f" velocity {r['vel_jump']:.2e} /s; mean |jerk| near joins {np.mean(r['jerk_join']):.3g}, elsewhere "

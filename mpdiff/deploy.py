@@ -11,6 +11,7 @@ reads the commanded state (pos, vel) of the current plan at t_s and asks the pol
   commanded state at the moment it arrives, so even a late plan joins without a jump.
 - The baselines' chunks (actions at the control rate) are interpolated linearly from the commanded position at
   the switch time through their actions; their velocity jumps at the joins, and `joins` measures by how much.
+  With `ensemble_m` the overlapping chunks are averaged instead (ACT's temporal ensembling).
 
 Times are seconds on the controller's clock; positions and velocities are the agent's raw action units (per
 second for velocities). A chunk's action k is aligned to t_s + k dt.
@@ -79,6 +80,7 @@ class LinearPlan(Plan):
     def __init__(self, chunk: np.ndarray, t0: float, dt: float, pos: np.ndarray) -> None:
         self.knots = np.concatenate([np.asarray(pos, np.float64)[None], np.asarray(chunk, np.float64)])
         self.t0, self.dt = t0, dt
+        self.end = t0 + (len(self.knots) - 1) * dt
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         u = (t - self.t0) / self.dt
@@ -88,6 +90,22 @@ class LinearPlan(Plan):
         frac = min(max(u - k, 0.0), 1.0)
         slope = (self.knots[k + 1] - self.knots[k]) / self.dt
         return self.knots[k] + frac * self.dt * slope, slope
+
+
+class EnsemblePlan(Plan):
+    """ACT's temporal ensembling (Zhao et al. 2023) of the baselines' chunks: at each time the average of the
+    chunks that still cover it, weighted exp(-m i) with i = 0 for the oldest; after them, the newest."""
+
+    def __init__(self, plans: list[LinearPlan], m: float) -> None:
+        self.plans, self.m, self.t0 = plans, m, plans[-1].t0
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        covering = [p for p in self.plans if t <= p.end] or self.plans[-1:]
+        weights = np.exp(-self.m * np.arange(len(covering)))
+        parts = [p.at(t) for p in covering]
+        pos = sum(w * p for w, (p, _) in zip(weights, parts, strict=True)) / weights.sum()
+        vel = sum(w * v for w, (_, v) in zip(weights, parts, strict=True)) / weights.sum()
+        return pos, vel
 
 
 @dataclass
@@ -109,7 +127,7 @@ class Controller:
 
     def __init__(self, agent: Agent, start_pos: np.ndarray, *, rate_hz: float = 1000.0,
                  replan_every_s: float | None = None, latency_s: float = 0.0,
-                 clock: Callable[[], float] = time.monotonic, seed: int = 0) -> None:
+                 clock: Callable[[], float] = time.monotonic, seed: int = 0, ensemble_m: float | None = None) -> None:
         c = agent.policy.config
         self.agent, self.rate_hz, self.clock = agent, rate_hz, clock
         self.replan_every_s = replan_every_s if replan_every_s is not None else c.t_act * c.dt
@@ -118,6 +136,7 @@ class Controller:
         self.pending: Plan | None = None
         self.rows: list[dict[str, np.ndarray]] = []  # observations, oldest first, with the commanded action
         self.latency_s = latency_s  # expected inference time: the given one, then the largest measured
+        self.ensemble_m = ensemble_m  # the baselines: temporal ensembling with this m (ACT: 0.01); None: off
         self.misses, self.joins = 0, []
         self.generator = torch.Generator(device=agent.device).manual_seed(seed)
         self._thread: threading.Thread | None = None
@@ -194,6 +213,11 @@ class Controller:
         return LinearPlan(raw, t0, agent.policy.config.dt, pos)
 
     def _switch(self, plan: Plan) -> None:
+        if self.ensemble_m is not None and isinstance(plan, LinearPlan):
+            members = self.plan.plans if isinstance(self.plan, EnsemblePlan) else \
+                [self.plan] if isinstance(self.plan, LinearPlan) else []
+            late, plan = plan.late, EnsemblePlan([p for p in members if p.end > plan.t0] + [plan], self.ensemble_m)
+            plan.late = late
         old_pos, old_vel = self.plan.at(plan.t0)
         new_pos, new_vel = plan.at(plan.t0)
         self.joins.append(Join(plan.t0, float(np.abs(new_pos - old_pos).max()), float(np.abs(new_vel - old_vel).max()),
@@ -224,4 +248,4 @@ class Controller:
 
 from mpdiff.serve import Client, Server  # noqa: E402  (the socket side; pyzmq is imported on use)
 
-__all__ = ["Client", "Controller", "HoldPlan", "Join", "LinearPlan", "Plan", "ProDMPPlan", "Server"]
+__all__ = ["Client", "Controller", "EnsemblePlan", "HoldPlan", "Join", "LinearPlan", "Plan", "ProDMPPlan", "Server"]

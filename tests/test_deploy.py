@@ -105,3 +105,19 @@ def test_a_rollout_through_the_controller_executes_its_stream() -> None:
     assert ep.failure is None and ep.late_plans >= 1 and ep.chunks >= 2
     stream = np.concatenate(ep.stream)  # (steps x 5, 4) setpoints at 50 Hz
     assert stream.shape == (1 + ep.steps * 5, 4) and np.isfinite(stream).all()  # the start, then 5 per step
+
+
+def test_temporal_ensembling_averages_the_chunks_that_cover_a_time() -> None:
+    from mpdiff.deploy import EnsemblePlan, LinearPlan
+
+    old = LinearPlan(np.array([[1.0], [2.0]]), t0=0.0, dt=0.1, pos=np.array([0.0]))  # 0 -> 1 -> 2 over 0.2 s
+    new = LinearPlan(np.array([[5.0], [5.0]]), t0=0.1, dt=0.1, pos=np.array([1.0]))  # 1 -> 5 -> 5 from 0.1 s
+    plan = EnsemblePlan([old, new], m=0.5)
+    w = np.exp(-0.5)  # the oldest weighs 1, the next exp(-m)
+    pos, vel = plan.at(0.15)
+    assert pos[0] == pytest.approx((1.5 + w * 3.0) / (1 + w)) and vel[0] == pytest.approx((10 + w * 40) / (1 + w))
+    assert plan.at(0.25)[0][0] == pytest.approx(5.0)  # after the old chunk's end only the new one is left
+    # the baselines' joins with ensembling are measured, like those without
+    ctrl = Controller(agent("dp_t"), start_pos=OFFSET, latency_s=0.02, clock=lambda: 0.0, ensemble_m=0.01)
+    run(ctrl, 2.5, lambda i: 0.02)
+    assert len(ctrl.joins) == 5 and all(np.isfinite([j.pos_jump, j.vel_jump]).all() for j in ctrl.joins)
