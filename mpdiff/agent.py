@@ -62,15 +62,11 @@ class Agent:
         """The last t_obs frames of each camera, resized as in training: {key: (B, t_obs, 3, H, W) uint8}."""
         if not self.spec.image_keys:
             return None
-        from mpdiff.data.images import resize
+        from mpdiff.data.images import resize_frames
 
         size = self.policy.config.images.resize
-        out = {}
-        for key in self.spec.image_keys:
-            x = torch.as_tensor(np.stack([np.asarray(h[key])[-self.t_obs:] for h in histories]))  # (B, T, H, W, 3)
-            x = resize(x.permute(0, 1, 4, 2, 3).float(), size).round().clamp(0, 255).to(torch.uint8)
-            out[key] = x.to(self.device)
-        return out
+        return {key: resize_frames(np.stack([np.asarray(h[key])[-self.t_obs:] for h in histories]), size)
+                .to(self.device) for key in self.spec.image_keys}
 
     def act(self, history: dict[str, np.ndarray], *, dt_out: float | None = None,
             generator: torch.Generator | None = None) -> np.ndarray:

@@ -48,6 +48,15 @@ def resize(frames: Tensor, size: tuple[int, int]) -> Tensor:
     return out.reshape(*lead, *out.shape[-3:])
 
 
+def resize_frames(frames: np.ndarray, size: tuple[int, int] | None) -> Tensor:
+    """uint8 frames (..., H, W, 3) -> uint8 (..., 3, size[0], size[1]) in one batched resize (none without size):
+    how frames are held, both in training windows and in an agent's history."""
+    x = torch.from_numpy(np.array(frames, dtype=np.uint8)).movedim(-1, -3)  # a copy: PIL arrays are read-only
+    if size is None or tuple(x.shape[-2:]) == tuple(size):
+        return x
+    return resize(x.float(), size).round().clamp(0, 255).to(torch.uint8)
+
+
 def random_crop(frames: Tensor, size: tuple[int, int], generator: torch.Generator | None = None) -> Tensor:
     """(B, T, 3, H, W) -> (B, T, 3, h, w): one random offset per sample, shared by its T frames."""
     B, _, _, H, W = frames.shape

@@ -133,7 +133,7 @@ def read_frames(demo: Demo, key: str, size: tuple[int, int] | None) -> Tensor:
     """All frames of one camera of a demonstration as uint8 (T, 3, H, W), resized to `size` (H, W).
 
     Raises InputError naming the file of a frame that is not uint8 RGB or not the size of the first."""
-    from mpdiff.data.images import resize
+    from mpdiff.data.images import resize_frames
 
     sequence = demo.images[key]
     out, first, frames = [], None, iter(sequence)
@@ -149,6 +149,5 @@ def read_frames(demo: Demo, key: str, size: tuple[int, int] | None) -> Tensor:
             raise InputError(f"{sequence.source(i)}: frame {i} is {frame.shape[0]}x{frame.shape[1]}, the first is "
                              f"{first[0]}x{first[1]}")
         first = frame.shape
-        x = torch.from_numpy(np.array(frame)).permute(2, 0, 1)[None].float()  # a copy: PIL arrays are read-only
-        out.append(x if size is None else resize(x, size))
-    return torch.cat(out).round().clamp(0, 255).to(torch.uint8)
+        out.append(frame)
+    return resize_frames(np.stack(out), size)
