@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mpdiff.nets import packed
 from mpdiff.nets.conditions import Cond
 from mpdiff.nets.embeddings import SigmaEmbedding
 
@@ -42,6 +43,11 @@ class Conv1dBlock(nn.Sequential):
         super().__init__(nn.Conv1d(c_in, c_out, kernel_size, padding=kernel_size // 2), nn.GroupNorm(n_groups, c_out),
                          nn.Mish())
 
+    def forward(self, x: Tensor) -> Tensor:
+        """x (B, C_in, L) -> (B, C_out, L); the convolution packed in inference (nets/packed.py)."""
+        conv, norm, act = self
+        return act(norm(packed.conv1d(conv, x)))
+
 
 class ConditionalResidualBlock1D(nn.Module):
     """Two conv blocks; FiLM (per-channel scale and bias from the condition) after the first; 1x1 skip."""
@@ -53,11 +59,12 @@ class ConditionalResidualBlock1D(nn.Module):
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
         self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
-    def forward(self, x: Tensor, cond: Tensor) -> Tensor:
-        """x (B, C_in, L), cond (B, cond_dim) -> (B, C_out, L)."""
-        scale, bias = self.film(cond)[..., None].chunk(2, dim=1)  # 2 x (B, C_out, 1)
+    def forward(self, x: Tensor, film: Tensor) -> Tensor:
+        """x (B, C_in, L), film = self.film(cond) (B, 2 C_out) -> (B, C_out, L)."""
+        scale, bias = film[..., None].chunk(2, dim=1)  # 2 x (B, C_out, 1)
         out = scale * self.conv1(x) + bias
-        return self.conv2(out) + self.skip(x)
+        skip = packed.conv1d(self.skip, x) if isinstance(self.skip, nn.Conv1d) else x
+        return self.conv2(out) + skip
 
 
 class ConditionalUnet1D(nn.Module):
@@ -96,11 +103,20 @@ class ConditionalUnet1D(nn.Module):
                                    nn.Conv1d(cfg.down_dims[0], input_dim, 1))
         self.multiple = 2 ** (len(cfg.down_dims) - 1)
 
-    def condition(self, step: Tensor, global_cond: Tensor) -> Tensor:
-        """The FiLM condition (B, step_embed_dim + cond) of every residual block: [step embedding, global_cond]."""
-        return torch.cat([self.step_emb(step), global_cond], dim=-1)
+    def blocks(self) -> list[ConditionalResidualBlock1D]:
+        """The residual blocks in the order `forward` visits them."""
+        down = [block for res1, res2, _ in self.down for block in (res1, res2)]
+        up = [block for res1, res2, _ in self.up for block in (res1, res2)]
+        return [*down, *self.mid, *up]
 
-    def forward(self, x: Tensor, step: Tensor, global_cond: Tensor, *, cond: Tensor | None = None) -> Tensor:
+    def condition(self, step: Tensor, global_cond: Tensor, absorbed: bool = False) -> Cond:
+        """What depends on the step and the observations only: every residual block's FiLM scale and bias
+        (B, 2 C_out) from [step embedding, global_cond], one `Cond` entry per block in visiting order, so that a
+        sampler computes them for all its steps in one batched pass (nets/conditions.py). `absorbed` is unused."""
+        vector = torch.cat([self.step_emb(step), global_cond], dim=-1)
+        return [(block.film(vector),) for block in self.blocks()]
+
+    def forward(self, x: Tensor, step: Tensor, global_cond: Tensor, *, cond: Cond | None = None) -> Tensor:
         """x (B, H, D), step (B,) diffusion step (or c_noise), global_cond (B, cond) -> (B, H, D); `cond`, if given,
         is `condition(step, global_cond)` computed beforehand."""
         H = x.shape[1]
@@ -108,18 +124,17 @@ class ConditionalUnet1D(nn.Module):
         h = x.transpose(1, 2)  # (B, H, D) -> (B, D, H) for Conv1d
         if pad:
             h = F.pad(h, (0, pad), mode="replicate")
-        if cond is None:
-            cond = self.condition(step, global_cond)
+        films = iter(film for film, in (cond if cond is not None else self.condition(step, global_cond)))
         skips = []
         for res1, res2, downsample in self.down:
-            h = res2(res1(h, cond), cond)
+            h = res2(res1(h, next(films)), next(films))
             skips.append(h)
-            h = downsample(h)
+            h = packed.conv1d(downsample, h) if isinstance(downsample, nn.Conv1d) else h
         for block in self.mid:
-            h = block(h, cond)
+            h = block(h, next(films))
         for res1, res2, upsample in self.up:
             h = torch.cat([h, skips.pop()], dim=1)
-            h = upsample(res2(res1(h, cond), cond))
+            h = packed.conv_transpose1d(upsample, res2(res1(h, next(films)), next(films)))
         return self.final(h)[..., :H].transpose(1, 2)  # (B, D, H + pad) -> (B, H, D)
 
 
@@ -142,11 +157,11 @@ class UNetReadout(nn.Module):
         self.head = nn.Linear(horizon * input_dim, output_dim)
 
     def condition(self, c_noise: Tensor, obs: Tensor, absorbed: bool = False) -> Cond:
-        """The U-Net's condition for c_noise (B,) and obs (B, t_obs, cond_dim), as a one-layer `Cond` so that the
+        """The U-Net's condition (every block's FiLM) for c_noise (B,) and obs (B, t_obs, cond_dim), so that the
         policies' per-level precomputation (`batched_conditions`) applies."""
-        return [(self.unet.condition(c_noise, obs.flatten(1)),)]
+        return self.unet.condition(c_noise, obs.flatten(1))
 
     def forward(self, x: Tensor, c_noise: Tensor, obs: Tensor, *, cond: Cond | None = None) -> Tensor:
         """x (B, H, D) scaled noisy actions, c_noise (B,), obs (B, t_obs, cond_dim) -> (B, output_dim)."""
-        c = (cond if cond is not None else self.condition(c_noise, obs))[0][0]
-        return self.head(self.unet(x, c_noise, obs.flatten(1), cond=c).flatten(1))
+        cond = cond if cond is not None else self.condition(c_noise, obs)
+        return self.head(self.unet(x, c_noise, obs.flatten(1), cond=cond).flatten(1))

@@ -125,5 +125,10 @@ class DPCPolicy(DiffusionPolicy):
         self.encoder = make_encoder("flat", c.obs_dim, c.t_obs, c.images)
         self.net = ConditionalUnet1D(c.net, c.action_dim, self.encoder.out_dim)
 
-    def eps(self, x: Tensor, t: Tensor, state: Tensor) -> Tensor:
-        return self.net(x, t.to(x.dtype), state)
+    def eps(self, x: Tensor, t: Tensor, state: Tensor, cond: Cond | None = None) -> Tensor:
+        return self.net(x, t.to(x.dtype), state, cond=cond)
+
+    def _eps_model(self, state: Tensor) -> Callable[[Tensor, Tensor], Tensor]:
+        steps = torch.tensor(self.schedule.timesteps(self.config.ddpm.num_steps), device=state.device)
+        conds = conditions_by_level(self.net, steps, steps.to(state.dtype), state)
+        return lambda x, t: self.eps(x, t, state, conds.get(t[0].item()))
