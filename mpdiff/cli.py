@@ -70,6 +70,53 @@ def _add_threads(parser: argparse.ArgumentParser) -> None:
                              " (docs/experiments/threads.md). Recorded beside every timing with the load average")
 
 
+FORMAT_NAMES = ("npz", "lerobot", "zarr", "robomimic", "minari")  # mpdiff.data.formats.FORMATS (without importing it)
+
+
+def _add_source(parser: argparse.ArgumentParser, flag: str = "--format") -> None:
+    """The options that say how to read a dataset: its format, the roles of its keys, a filter key."""
+    parser.add_argument(flag, default=None, choices=FORMAT_NAMES, metavar="F", dest="format",
+                        help=f"the data's format: {_one_of(FORMAT_NAMES)} (npz: mpdiff's folders of <key>.npz; the"
+                             " others as LeRobot v3.0/v2.x, Diffusion Policy zarr, robomimic HDF5 and Minari store"
+                             " them). Detected from the layout when omitted")
+    parser.add_argument("--map", action="append", default=[], metavar="ROLE=KEY[,KEY]",
+                        help="which of the data's keys are the observations (obs=K1,K2: concatenated in this order),"
+                             " the actions (action=K) or the cameras (images=CAM); repeat for several roles."
+                             " Overrides the description stored in the data, --task's or the format's (LeRobot:"
+                             " observation.* and action; zarr: action and the rest; robomimic: obs/* and actions;"
+                             " Minari: observations and actions). The initial state is the previous action")
+    parser.add_argument("--filter", default=None, metavar="NAME",
+                        help="only the demonstrations of this robomimic filter key (mask/NAME, e.g. train) or"
+                             " LeRobot split (meta/info.json splits)")
+
+
+def _add_convert(sub: argparse._SubParsersAction) -> None:
+    conv = sub.add_parser(
+        "convert", formatter_class=_Formatter, help="convert demonstrations between LeRobot, zarr, robomimic, ...",
+        description="Read demonstrations in one format and write them in another: from LeRobot (v3.0 and v2.x:"
+                    " parquet frames, mp4 videos), Diffusion Policy's zarr ReplayBuffer (a folder or .zarr.zip),"
+                    " robomimic HDF5, Minari or mpdiff's npz folders; to npz, LeRobot v3.0 (H.264 mp4 for cameras)"
+                    " or zarr. Every array is kept as it is (camera frames within the video codec's rounding when"
+                    " LeRobot is involved). DST must not exist; it appears only once complete. Needs"
+                    ' pip install "mpdiff[formats]".',
+        epilog="examples:\n  mpdiff convert ../shared/data/obstacle_avoidance oa.zarr.zip --task oa\n"
+               "  mpdiff convert pusht_replay.zarr data/pusht --dt 0.1 --map obs=state\n"
+               "  mpdiff convert lift_ph.hdf5 data/lift --filter train\n"
+               "  mpdiff convert data/btm btm-lerobot --to lerobot")
+    conv.add_argument("src", metavar="SRC", help="the dataset to read (a folder or a file)")
+    conv.add_argument("dst", metavar="DST", help="the dataset to write (a new path)")
+    _add_source(conv, "--from")
+    conv.add_argument("--to", default=None, choices=("npz", "lerobot", "zarr"), metavar="F",
+                      help="format of DST: npz, lerobot or zarr (a DST ending in .zip: a zipped store). Default: zarr"
+                           " when DST ends in .zarr or .zarr.zip, else npz")
+    conv.add_argument("--task", default=None, choices=TASK_NAMES, metavar="TASK",
+                      help=f"the task ({_one_of(TASK_NAMES)}) whose dataset description to use when SRC stores none")
+    conv.add_argument("--dt", type=float, default=None, metavar="S",
+                      help="control period in seconds, for sources that store none (zarr, Minari) or to override it")
+    _add_threads(conv)
+    conv.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
 def _add_latency(sub: argparse._SubParsersAction) -> None:
     lat = sub.add_parser(
         "latency", formatter_class=_Formatter,
@@ -108,8 +155,11 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                     " (e.g. --t_pred=24, --optim.lr=3e-4, --net.d_model=128, --diffusion.num_steps=5).",
         epilog="examples:\n  mpdiff train --data data/btm --task btm --policy mpd --out runs/btm-mpd\n"
                "  mpdiff train --data ../shared/data/obstacle_avoidance --task oa --preset tiny --steps 200\n"
+               "  mpdiff train --data pusht.zarr.zip --format zarr --map obs=state --data.dt=0.1\n"
                "  mpdiff train --resume runs/btm-mpd")
-    tr.add_argument("--data", metavar="DIR", help="folder of demonstration folders")
+    tr.add_argument("--data", metavar="DIR", help="folder of demonstration folders, or a dataset in another format"
+                                                  " (--format)")
+    _add_source(tr)
     tr.add_argument("--task", default=None, choices=TASK_NAMES, metavar="TASK",
                     help=f"the task ({_one_of(TASK_NAMES)}): its dataset description when DIR has no dataset.yaml,"
                          " its presets (presets/tasks.yaml) and, with train.eval_every > 0, its rollouts")
@@ -162,8 +212,11 @@ def _add_info(sub: argparse._SubParsersAction) -> None:
         "info", formatter_class=_Formatter, help="summarise a folder of demonstrations",
         description="Demonstrations, lengths, keys with shapes, dtypes and ranges, and the number of training"
                     " windows for the given t_obs and t_pred.",
-        epilog="example:\n  mpdiff info ../shared/data/obstacle_avoidance --task oa")
-    info.add_argument("data", metavar="DIR", help="folder of demonstration folders")
+        epilog="examples:\n  mpdiff info ../shared/data/obstacle_avoidance --task oa\n"
+               "  mpdiff info lift_ph.hdf5 --filter train")
+    info.add_argument("data", metavar="DIR", help="folder of demonstration folders, or a dataset in another format"
+                                                  " (--format)")
+    _add_source(info)
     info.add_argument("--task", default=None, choices=TASK_NAMES, metavar="TASK",
                       help=f"the task ({_one_of(TASK_NAMES)}) whose dataset description to use if DIR has no"
                            " dataset.yaml")
@@ -404,6 +457,7 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_train(sub)
     _add_demos(sub)
     _add_info(sub)
+    _add_convert(sub)
     _add_eval(sub)
     _add_eval_demos(sub)
     _add_report(sub)
@@ -429,6 +483,7 @@ def _split_overrides(extra: list[str]) -> dict:
 
 def _cmd_train(args: argparse.Namespace, extra: list[str]) -> int:
     from mpdiff.config import to_dict
+    from mpdiff.data.formats import parse_map
     from mpdiff.runtime import resolve_device
     from mpdiff.train import load_run_config, resolve_config, train
 
@@ -436,15 +491,16 @@ def _cmd_train(args: argparse.Namespace, extra: list[str]) -> int:
     device = resolve_device(args.device)
     if args.resume:
         run_dir = Path(args.resume)
-        if args.data or overrides:
-            raise InputError("--resume: continues with the run's saved config; drop --data and overrides")
+        if args.data or overrides or args.format or args.map or args.filter:
+            raise InputError("--resume: continues with the run's saved config; drop --data, its options and overrides")
         cfg, demos = load_run_config(run_dir), None
     else:
         if not args.data:
             raise InputError("--data: required (or --resume RUN_DIR)")
         train_over = {"train.checkpoint_every": args.checkpoint_every} if args.checkpoint_every else {}
         cfg, demos = resolve_config(args.data, args.policy, args.preset, args.task, args.num_demos,
-                                    overrides | train_over, steps=args.steps, seed=args.seed, obs=args.obs)
+                                    overrides | train_over, steps=args.steps, seed=args.seed, obs=args.obs,
+                                    data_format=args.format, mapping=parse_map(args.map), data_filter=args.filter)
         run_dir = Path(args.out or f"runs/{args.task or Path(args.data).name}-{args.policy}")
         if (run_dir / "config.json").exists():
             raise InputError(f"--out: {run_dir} already holds a run; use --resume {run_dir} or another --out")
@@ -482,11 +538,33 @@ def _cmd_demos(args: argparse.Namespace, extra: list[str]) -> int:
 
 
 def _cmd_info(args: argparse.Namespace, extra: list[str]) -> int:
+    from mpdiff.data.formats import parse_map
     from mpdiff.data.info import dataset_summary, format_summary
 
     if extra:
         raise InputError(f"unrecognized arguments: {' '.join(extra)}")
-    print(format_summary(dataset_summary(Path(args.data), args.task, args.t_obs, args.t_pred)))
+    print(format_summary(dataset_summary(Path(args.data), args.task, args.t_obs, args.t_pred, args.format,
+                                         parse_map(args.map), args.filter)))
+    return 0
+
+
+def _cmd_convert(args: argparse.Namespace, extra: list[str]) -> int:
+    from mpdiff.data.formats import convert, default_target, parse_map
+
+    if extra:
+        raise InputError(f"unrecognized arguments: {' '.join(extra)}")
+    to = args.to or default_target(args.dst)
+    data = convert(args.src, args.dst, args.format, to, parse_map(args.map), task=args.task, mask=args.filter,
+                   dt=args.dt, progress=not args.no_progress)
+    d = data.description
+    steps = sum(len(demo) for demo in data.demos)
+    print(f"{len(data.demos)} demonstrations, {steps} steps: {args.src} ({data.format}) -> {args.dst} ({to})")
+    if d.get("obs_keys") or d.get("image_keys"):
+        print(f"description: dt {d.get('dt', 0.1):.4g} s, observations {', '.join(d.get('obs_keys') or []) or '-'},"
+              f" actions {d.get('action_key')}, cameras {', '.join(d.get('image_keys') or []) or '-'}"
+              + ("" if to != "lerobot" else " (as named in the source; LeRobot names in DST/meta/mpdiff.yaml)"))
+    for note in data.notes:
+        print(f"note: {note}")
     return 0
 
 
@@ -647,9 +725,9 @@ def _cmd_quickstart(args: argparse.Namespace, extra: list[str]) -> int:
                       progress=not args.no_progress)
 
 
-COMMANDS = {"latency": _cmd_latency, "train": _cmd_train, "info": _cmd_info, "demos": _cmd_demos,
-            "eval": _cmd_eval, "eval-demos": _cmd_eval_demos, "report": _cmd_report, "quickstart": _cmd_quickstart,
-            "sweep": _cmd_sweep, "bench": _cmd_bench, "serve": _cmd_serve}
+COMMANDS = {"latency": _cmd_latency, "train": _cmd_train, "info": _cmd_info, "convert": _cmd_convert,
+            "demos": _cmd_demos, "eval": _cmd_eval, "eval-demos": _cmd_eval_demos, "report": _cmd_report,
+            "quickstart": _cmd_quickstart, "sweep": _cmd_sweep, "bench": _cmd_bench, "serve": _cmd_serve}
 
 
 def main(argv: list[str] | None = None) -> int:

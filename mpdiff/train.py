@@ -28,9 +28,9 @@ from tqdm import tqdm
 from mpdiff.checkpoint import load_checkpoint, save_checkpoint
 from mpdiff.config import dotted_to_nested as nested
 from mpdiff.config import from_dict, load_preset, merge, to_dict
-from mpdiff.data.demos import load_demos
+from mpdiff.data import formats
 from mpdiff.data.normalize import Normalizer
-from mpdiff.data.spec import DatasetSpec, load_spec
+from mpdiff.data.spec import DatasetSpec
 from mpdiff.data.windows import Windows, fit_normalizer, make_windows, split_demos
 from mpdiff.errors import InputError
 from mpdiff.io import write_bytes_atomic, write_json_atomic
@@ -79,6 +79,8 @@ class RunConfig:
     preset: str = "cpu"
     task: str | None = None
     num_demos: int | None = None
+    data_format: str | None = None  # how `data` is stored (mpdiff.data.formats); None: mpdiff's npz folders
+    data_filter: str | None = None  # the robomimic filter key or LeRobot split that selects the demonstrations
     train: TrainConfig = field(default_factory=TrainConfig)
     dataset: DatasetSpec = field(default_factory=lambda: DatasetSpec(obs_keys=("obs",)))
     policy: dict = field(default_factory=dict)  # the policy's config, as to_dict gives it
@@ -90,8 +92,13 @@ CAMERA_KEY = "rgb"  # the frames `mpdiff demos --images` records
 
 def resolve_config(data: str, policy_name: str, preset: str = "cpu", task: str | None = None,
                    num_demos: int | None = None, overrides: dict[str, Any] | None = None,
-                   steps: int | None = None, seed: int | None = None, obs: str = "state") -> tuple[RunConfig, list]:
+                   steps: int | None = None, seed: int | None = None, obs: str = "state",
+                   data_format: str | None = None, mapping: formats.KeyMap | None = None,
+                   data_filter: str | None = None) -> tuple[RunConfig, list]:
     """Build the run config from presets (train.yaml, tasks.yaml, policies.yaml) and dotted overrides.
+
+    `data` is in `data_format` (mpdiff.data.formats; detected when None), its keys' roles overridden by `mapping`,
+    its demonstrations limited to the filter key or split `data_filter`.
 
     Overrides `train.*` go to TrainConfig, `data.*` to the DatasetSpec, all others to the policy config
     (e.g. `optim.lr`, `net.d_model`). `obs`: "state" (the dataset description's observation keys), "rgb" (its
@@ -102,7 +109,8 @@ def resolve_config(data: str, policy_name: str, preset: str = "cpu", task: str |
     if preset not in PRESETS:
         raise InputError(f"--preset: unknown preset {preset!r}; known: {', '.join(PRESETS)}")
     over = nested(overrides or {})
-    spec = load_spec(Path(data), task)
+    fmt = formats.detect_format(data) if data_format is None else data_format
+    spec, source = formats.training_spec(data, fmt, task, mapping, data_filter, num_demos)
     if "data" in over:
         spec = from_dict(DatasetSpec, merge(to_dict(spec), over.pop("data")), prefix="data.")
     if obs not in OBS_CHOICES:
@@ -122,7 +130,7 @@ def resolve_config(data: str, policy_name: str, preset: str = "cpu", task: str |
         train_values["seed"] = seed
     train_cfg = from_dict(TrainConfig, train_values, prefix="train.")
 
-    demos = load_demos(Path(data), spec.stored_keys, spec.image_keys, num_demos)
+    demos = formats.training_demos(data, fmt, spec, num_demos, data_filter, source)
     obs_dim = sum(int(demos[0].arrays[spec.velocities.get(k, k)][0].size)
                   for k in spec.obs_keys)
     action_dim = int(demos[0].arrays[spec.action_key][0].size)
@@ -135,7 +143,8 @@ def resolve_config(data: str, policy_name: str, preset: str = "cpu", task: str |
     cfg = policy_config(policy_name, obs_dim, action_dim, preset, _dotted(policy_over))
     # absolute, so that `mpdiff train --resume` works from any folder
     run = RunConfig(data=str(Path(data).resolve()), policy_name=policy_name, preset=preset, task=task,
-                    num_demos=num_demos, train=train_cfg, dataset=spec, policy=to_dict(cfg))
+                    num_demos=num_demos, data_format=None if fmt == "npz" else fmt, data_filter=data_filter,
+                    train=train_cfg, dataset=spec, policy=to_dict(cfg))
     return run, demos
 
 
@@ -332,7 +341,7 @@ class Trainer:
         # -- data and normaliser (fitted on the training demonstrations only)
         spec, pc = cfg.dataset, cfg.policy
         if demos is None:
-            demos = load_demos(Path(cfg.data), spec.stored_keys, spec.image_keys, cfg.num_demos)
+            demos = formats.training_demos(cfg.data, cfg.data_format or "npz", spec, cfg.num_demos, cfg.data_filter)
         self.train_demos, self.val_demos = split_demos(demos, spec.val_fraction, tc.seed)
         self.norm = fit_normalizer(self.train_demos, spec)
         size = tuple(pc["images"]["resize"])

@@ -1,4 +1,4 @@
-"""`mpdiff info`: what a folder of demonstrations holds."""
+"""`mpdiff info`: what a folder of demonstrations (or a dataset in another format, mpdiff.data.formats) holds."""
 
 from __future__ import annotations
 
@@ -6,19 +6,30 @@ from pathlib import Path
 
 import numpy as np
 
+from mpdiff.data import formats
 from mpdiff.data.demos import demo_folders, load_demos
 from mpdiff.data.spec import load_spec
 from mpdiff.errors import InputError
 
 
-def dataset_summary(root: Path, task: str | None, t_obs: int, t_pred: int) -> dict:
-    """Demonstration count and lengths, every key's shape, dtype and range, and the window count."""
-    spec = load_spec(root, task) if task is not None or (Path(root) / "dataset.yaml").exists() else None
-    # every key, so that a broken file anywhere is reported; camera frames are read lazily, never summed up
-    cameras = tuple(spec.image_keys) if spec is not None and spec.image_keys else ()
-    if not cameras and any((f / "rgb.npz").exists() or (f / "rgb").is_dir() for f in demo_folders(root)[:1]):
-        cameras = ("rgb",)  # what `mpdiff demos --images` records
-    demos = load_demos(root, image_keys=cameras)
+def dataset_summary(root: Path, task: str | None, t_obs: int, t_pred: int, fmt: str | None = None,
+                    mapping: formats.KeyMap | None = None, mask: str | None = None) -> dict:
+    """Demonstration count and lengths, every key's shape, dtype and range, and the window count. `fmt`, `mapping`
+    and `mask` as for `mpdiff.data.formats.read` (the format is detected when None)."""
+    fmt = formats.detect_format(root) if fmt is None else fmt
+    notes, masks = [], {}
+    if fmt == "npz" and not mapping and mask is None:
+        spec = load_spec(root, task) if task is not None or (Path(root) / "dataset.yaml").exists() else None
+        # every key, so that a broken file anywhere is reported; camera frames are read lazily, never summed up
+        cameras = tuple(spec.image_keys) if spec is not None and spec.image_keys else ()
+        if not cameras and any((f / "rgb.npz").exists() or (f / "rgb").is_dir() for f in demo_folders(root)[:1]):
+            cameras = ("rgb",)  # what `mpdiff demos --images` records
+        demos = load_demos(root, image_keys=cameras)
+    else:
+        source = formats.read(root, fmt, mapping, task=task, mask=mask)
+        demos, notes, masks = source.demos, source.notes, {k: len(v) for k, v in source.masks.items()}
+        cameras = tuple(source.demos[0].images)
+        spec = _spec(source.description)
     lengths = np.array([len(d) for d in demos])
     window = t_obs + t_pred - 1
     keys = {}
@@ -39,21 +50,37 @@ def dataset_summary(root: Path, task: str | None, t_obs: int, t_pred: int) -> di
         "spec": None if spec is None else {"dt": spec.dt, "obs_keys": list(spec.obs_keys),
                                            "action_key": spec.action_key, "normalization": spec.normalization,
                                            "image_keys": list(spec.image_keys)},
+        "format": fmt, "notes": notes, "masks": masks,
     }
+
+
+def _spec(description: dict) -> object:
+    """The DatasetSpec of a description, None while it names no observations (info still shows the keys)."""
+    from mpdiff.config import from_dict
+    from mpdiff.data.spec import DatasetSpec
+
+    try:
+        return from_dict(DatasetSpec, {k: v for k, v in description.items() if v is not None})
+    except InputError:
+        return None
 
 
 def format_summary(s: dict) -> str:
     """The summary as aligned text."""
     length = s["length"]
     lines = [f"{s['path']}: {s['demos']} demonstrations, {s['steps']} steps "
-             f"(length {length['min']} / {length['mean']:.1f} / {length['max']} min / mean / max)"]
+             f"(length {length['min']} / {length['mean']:.1f} / {length['max']} min / mean / max)"
+             + (f", format {s['format']}" if s.get("format", "npz") != "npz" else "")]
     if s["spec"]:
         sp = s["spec"]
         lines.append(f"description: dt {sp['dt']:.4g} s, observations {', '.join(sp['obs_keys'])}, "
                      f"actions {sp['action_key']}, normalisation {sp['normalization']}"
                      + (f", cameras {', '.join(sp['image_keys'])} (train --obs rgb)" if sp["image_keys"] else ""))
     else:
-        lines.append("description: none (add a dataset.yaml or pass --task)")
+        lines.append("description: none (add a dataset.yaml, pass --task or --map obs=KEY --map action=KEY)")
+    lines += [f"note: {n}" for n in s.get("notes", [])]
+    if s.get("masks"):
+        lines.append("filter keys (--filter): " + ", ".join(f"{k} ({n})" for k, n in s["masks"].items()))
     lines.append(f"windows of t_obs + t_pred - 1 = {s['window']} steps: {s['windows']}"
                  + (f" ({len(s['too_short'])} demonstrations too short)" if s["too_short"] else ""))
     for key, shape in s.get("cameras", {}).items():
