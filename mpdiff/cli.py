@@ -8,6 +8,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+from mpdiff.data.formats import FORMATS, WRITABLE
 from mpdiff.errors import InputError
 from mpdiff.policies import POLICY_NAMES
 from mpdiff.policies import PRESETS as PRESET_NAMES
@@ -70,16 +71,13 @@ def _add_threads(parser: argparse.ArgumentParser) -> None:
                              " (docs/experiments/threads.md). Recorded beside every timing with the load average")
 
 
-FORMAT_NAMES = ("npz", "lerobot", "zarr", "robomimic", "minari")  # mpdiff.data.formats.FORMATS (without importing it)
-
-
 def _add_source(parser: argparse.ArgumentParser, flag: str = "--format") -> None:
     """The options that say how to read a dataset: its format, the roles of its keys, a filter key."""
-    parser.add_argument(flag, default=None, choices=FORMAT_NAMES, metavar="F", dest="format",
-                        help=f"the data's format: {_one_of(FORMAT_NAMES)} (npz: mpdiff's folders of <key>.npz; the"
+    parser.add_argument(flag, default=None, choices=FORMATS, metavar="F", dest="format",
+                        help=f"the data's format: {_one_of(FORMATS)} (npz: mpdiff's folders of <key>.npz; the"
                              " others as LeRobot v3.0/v2.x, Diffusion Policy zarr, robomimic HDF5 and Minari store"
                              " them). Detected from the layout when omitted")
-    parser.add_argument("--map", action="append", default=[], metavar="ROLE=KEY[,KEY]",
+    parser.add_argument("--map", action="append", default=None, metavar="ROLE=KEY[,KEY]",
                         help="which of the data's keys are the observations (obs=K1,K2: concatenated in this order),"
                              " the actions (action=K) or the cameras (images=CAM); repeat for several roles."
                              " Overrides the description stored in the data, --task's or the format's (LeRobot:"
@@ -106,8 +104,8 @@ def _add_convert(sub: argparse._SubParsersAction) -> None:
     conv.add_argument("src", metavar="SRC", help="the dataset to read (a folder or a file)")
     conv.add_argument("dst", metavar="DST", help="the dataset to write (a new path)")
     _add_source(conv, "--from")
-    conv.add_argument("--to", default=None, choices=("npz", "lerobot", "zarr"), metavar="F",
-                      help="format of DST: npz, lerobot or zarr (a DST ending in .zip: a zipped store). Default: zarr"
+    conv.add_argument("--to", default=None, choices=WRITABLE, metavar="F",
+                      help=f"format of DST: {_one_of(WRITABLE)} (a DST ending in .zip: a zipped store). Default: zarr"
                            " when DST ends in .zarr or .zarr.zip, else npz")
     conv.add_argument("--task", default=None, choices=TASK_NAMES, metavar="TASK",
                       help=f"the task ({_one_of(TASK_NAMES)}) whose dataset description to use when SRC stores none")

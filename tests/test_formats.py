@@ -21,7 +21,7 @@ from paths import OA, needs_oa
 
 from mpdiff.cli import main
 from mpdiff.data import formats
-from mpdiff.data.formats.lerobot import names_for
+from mpdiff.data.formats.lerobot_write import names_for
 from mpdiff.data.formats.video import VideoWriter, probe
 
 h5py = pytest.importorskip("h5py")

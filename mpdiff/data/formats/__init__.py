@@ -181,7 +181,7 @@ def default_target(dst: str | Path) -> str:
 
 def write(data: Dataset, out: str | Path, fmt: str, progress: bool = True) -> None:
     """`data` written at `out` (which must not exist) in format `fmt`. Raises InputError naming --to or the key."""
-    from mpdiff.data.formats import lerobot, npz, zarr_dp
+    from mpdiff.data.formats import lerobot_write, npz, zarr_dp
 
     out = Path(out)
     if fmt not in WRITABLE:
@@ -191,7 +191,7 @@ def write(data: Dataset, out: str | Path, fmt: str, progress: bool = True) -> No
     if fmt == "zarr" and out.suffix == ".zip" and not out.name.endswith(".zarr.zip"):
         raise InputError(f"{out}: a zipped ReplayBuffer is named *.zarr.zip")
     out.parent.mkdir(parents=True, exist_ok=True)
-    {"npz": npz.write, "lerobot": lerobot.write, "zarr": zarr_dp.write}[fmt](data, out, progress)
+    {"npz": npz.write, "lerobot": lerobot_write.write, "zarr": zarr_dp.write}[fmt](data, out, progress)
 
 
 def convert(src: str | Path, dst: str | Path, src_fmt: str | None = None, dst_fmt: str | None = None,
