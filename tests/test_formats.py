@@ -258,7 +258,7 @@ def test_camera_frames_round_trip(to: str, root: Path, with_camera: Path) -> Non
 
 
 @pytest.mark.xfail(strict=True, raises=KeyError, reason="the image encoders are a torch ModuleDict keyed by camera "
-                   "name, which cannot hold LeRobot's dotted names (observation.images.rgb); mpdiff/nets/encoders.py")
+                   "name, which cannot hold LeRobot's dotted names (observation.images.rgb); mpdiff/nets/resnet.py")
 def test_train_on_lerobot_camera_frames(root: Path, with_camera: Path, capsys: pytest.CaptureFixture) -> None:
     out = root / "camera_train_lerobot"
     assert main(["convert", str(with_camera), str(out), "--to", "lerobot", "--no-progress"]) == 0
