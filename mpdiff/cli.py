@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import textwrap
@@ -16,6 +17,7 @@ from mpdiff.runtime import DEFAULT_THREADS
 from mpdiff.tasks import EXPERT_TASKS, TASKS
 
 TASK_NAMES = tuple(TASKS)
+LATENCY_POLICIES = (*POLICY_NAMES, "mpd_cm")  # the trainable policies and the distilled one-step MPD
 
 
 def _one_of(names: tuple[str, ...]) -> str:
@@ -122,8 +124,9 @@ def _add_latency(sub: argparse._SubParsersAction) -> None:
         description="Time `predict` at batch 1 for fresh policies (random weights; latency does not depend on them)"
                     " and ProDMP decoding alone, and print a table with the machine named.",
         epilog="example:\n  mpdiff latency --policy mpd --preset paper --obs-dim 16 --action-dim 4")
-    lat.add_argument("--policy", default="mpd", choices=(*POLICY_NAMES, "all"), metavar="NAME",
-                     help=f"policy to time: one of {', '.join(POLICY_NAMES)} or all")
+    lat.add_argument("--policy", default="mpd", choices=(*LATENCY_POLICIES, "all"), metavar="NAME",
+                     help=f"policy to time: one of {', '.join(LATENCY_POLICIES)} (mpd_cm: the one-step MPD of"
+                          " mpdiff distill) or all")
     lat.add_argument("--preset", default="paper", choices=(*PRESET_NAMES, "all"), metavar="PRESET",
                      help=f"model profile: one of {', '.join(PRESET_NAMES)} or all (default paper, unlike train's"
                           " cpu: the sizes whose latency the paper reports)")
@@ -380,6 +383,30 @@ def _add_backend(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
+def _add_distill(sub: argparse._SubParsersAction) -> None:
+    di = sub.add_parser(
+        "distill", formatter_class=_Formatter, help="a one-step MPD from a trained MPD run (consistency distillation)",
+        description="Consistency distillation of a trained MPD run into a student (policy mpd_cm) that samples a"
+                    " chunk in one network call: the teacher's probability-flow ODE between adjacent noise levels, an"
+                    " EMA target network and the distance between the decoded trajectories. The student's run has"
+                    " the teacher's data, split, network sizes and checkpoint selection, starts from the teacher's"
+                    " weights, and works with mpdiff eval, report, train --resume and mpdiff.load. Further"
+                    " --section.key=value overrides: train.* the loop, consistency.* the distillation (num_levels,"
+                    " target_decay, solver euler|heun, sample_steps), any other policy field (e.g. --optim.lr=5e-5).",
+        epilog="examples:\n  mpdiff distill runs/btm-mpd --out runs/btm-mpd-1step\n"
+               "  mpdiff eval runs/btm-mpd-1step --task btm --episodes 100\n"
+               "  mpdiff distill runs/btm-mpd --out runs/btm-mpd-1step   # again: resumes it")
+    di.add_argument("teacher", metavar="RUN_DIR", help="the teacher: a trained MPD run directory")
+    di.add_argument("--out", required=True, metavar="RUN_DIR",
+                    help="the student's run directory (resumed when it already holds this distillation)")
+    di.add_argument("--checkpoint", default="best", metavar="NAME", help="the teacher's checkpoint (best or last)")
+    di.add_argument("--steps", type=_positive_int, default=None, metavar="N",
+                    help="optimiser steps of the distillation (default 4000)")
+    di.add_argument("--device", default="auto", metavar="DEV", help="auto (cuda when present), cpu or cuda")
+    _add_threads(di)
+    di.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
 def _add_serve(sub: argparse._SubParsersAction) -> None:
     sv = sub.add_parser(
         "serve", formatter_class=_Formatter, help="serve a trained agent: observations in, setpoints out (ZeroMQ)",
@@ -463,6 +490,7 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_sweep(sub)
     _add_bench(sub)
     _add_serve(sub)
+    _add_distill(sub)
     return parser
 
 
@@ -575,7 +603,7 @@ def _cmd_latency(args: argparse.Namespace, extra: list[str]) -> int:
     from mpdiff.runtime import machine_info, resolve_device
 
     device = resolve_device(args.device)
-    names = POLICY_NAMES if args.policy == "all" else (args.policy,)
+    names = LATENCY_POLICIES if args.policy == "all" else (args.policy,)
     presets = PRESET_NAMES if args.preset == "all" else (args.preset,)
     rows = [prodmp_latency(calls=args.calls, warmup=args.warmup, device=device),
             prodmp_latency(dense_dt=0.001, calls=args.calls, warmup=args.warmup, device=device)]
@@ -690,6 +718,33 @@ def _cmd_bench(args: argparse.Namespace, extra: list[str]) -> int:
     return 0
 
 
+def _cmd_distill(args: argparse.Namespace, extra: list[str]) -> int:
+    from mpdiff.distill import distill_config, initialise_from_teacher
+    from mpdiff.eval.select import selection_hook
+    from mpdiff.runtime import resolve_device
+    from mpdiff.train import load_run_config, train
+
+    device = resolve_device(args.device)
+    cfg = distill_config(args.teacher, checkpoint=args.checkpoint, steps=args.steps,
+                         overrides=_split_overrides(extra))
+    run_dir = Path(args.out)
+    resume = (run_dir / "checkpoints" / "last").is_dir()
+    if resume:
+        saved = load_run_config(run_dir)
+        if saved.policy.get("consistency", {}).get("teacher") != cfg.policy["consistency"]["teacher"]:
+            raise InputError(f"--out: {run_dir} holds another run; choose another --out")
+        cfg = saved if args.steps is None else dataclasses.replace(
+            saved, train=dataclasses.replace(saved.train, steps=args.steps))
+    elif (run_dir / "config.json").exists():
+        raise InputError(f"--out: {run_dir} holds a run without checkpoints; remove it or choose another --out")
+    print(f"distilling {cfg.policy['consistency']['teacher']} -> {run_dir}" + (" (resumed)" if resume else ""),
+          flush=True)
+    result = train(cfg, run_dir, resume=resume, device=device, eval_hook=selection_hook(cfg),
+                   progress=not args.no_progress, initialise=None if resume else initialise_from_teacher)
+    print(f"distilled {result['step']} steps -> {run_dir}; best = step {result['best']['step']}")
+    return 0
+
+
 def _cmd_serve(args: argparse.Namespace, extra: list[str]) -> int:
     import logging
     import signal
@@ -725,7 +780,8 @@ def _cmd_quickstart(args: argparse.Namespace, extra: list[str]) -> int:
 
 COMMANDS = {"latency": _cmd_latency, "train": _cmd_train, "info": _cmd_info, "convert": _cmd_convert,
             "demos": _cmd_demos, "eval": _cmd_eval, "eval-demos": _cmd_eval_demos, "report": _cmd_report,
-            "quickstart": _cmd_quickstart, "sweep": _cmd_sweep, "bench": _cmd_bench, "serve": _cmd_serve}
+            "quickstart": _cmd_quickstart, "sweep": _cmd_sweep, "bench": _cmd_bench, "serve": _cmd_serve,
+            "distill": _cmd_distill}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -300,8 +300,12 @@ EvalHook = Callable[[Policy, Normalizer, int], dict]
 
 
 def train(cfg: RunConfig, run_dir: Path, *, demos: list | None = None, resume: bool = False,
-          device: torch.device | None = None, eval_hook: EvalHook | None = None, progress: bool = True) -> dict:
+          device: torch.device | None = None, eval_hook: EvalHook | None = None, progress: bool = True,
+          initialise: Callable[[Policy], None] | None = None) -> dict:
     """Train `cfg` in `run_dir` (resuming from its last checkpoint with resume) and return the final records.
+
+    initialise(policy) sets a new run's first weights in place (mpdiff.distill: the teacher's); the EMA starts
+    from them.
 
     eval_hook(ema_policy, normalizer, step) -> metrics runs every train.eval_every steps (and at the end) on the
     main process; its "score" (higher is better) then chooses the best checkpoint instead of the validation loss
@@ -310,6 +314,9 @@ def train(cfg: RunConfig, run_dir: Path, *, demos: list | None = None, resume: b
     if resume:
         trainer.resume()
     else:
+        if initialise is not None:
+            initialise(trainer.policy)
+            trainer.ema = make_ema(trainer.policy)
         trainer.start()
     bar = tqdm(total=cfg.train.steps, initial=trainer.step, desc=f"train {cfg.policy_name}", unit="step",
                dynamic_ncols=True, disable=not (progress and trainer.ddp.main), mininterval=0.5)

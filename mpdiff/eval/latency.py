@@ -45,9 +45,10 @@ def policy_latency(name: str, preset: str, obs_dim: int, action_dim: int, *, cal
     init_pos, init_vel = torch.randn(1, action_dim, device=device), torch.randn(1, action_dim, device=device)
     result = time_calls(lambda: policy.predict(obs, init_pos, init_vel, dt_out=dt_out, generator=g), calls,
                         warmup, device)
-    steps = getattr(c, "diffusion", None) or getattr(c, "ddpm", None)
-    params = sum(p.numel() for p in policy.parameters())
-    return {"what": f"{name} predict", "policy": name, "preset": preset, "steps": steps.num_steps,
+    consistency = getattr(c, "consistency", None)  # the one-step MPD: its network calls, not the teacher's steps
+    steps = consistency.sample_steps if consistency else (getattr(c, "diffusion", None) or c.ddpm).num_steps
+    params = sum(p.numel() for p in policy.parameters() if p.requires_grad)  # not a distilled target network
+    return {"what": f"{name} predict", "policy": name, "preset": preset, "steps": steps,
             "params": params, "dt_out": dt_out, **result}
 
 

@@ -10,6 +10,7 @@ from mpdiff.errors import InputError
 from mpdiff.policies import PRESETS
 from mpdiff.policies.base import Policy, PolicyConfig
 from mpdiff.policies.beso import BESOConfig, BESOPolicy
+from mpdiff.policies.consistency import MPDConsistencyConfig, MPDConsistencyPolicy
 from mpdiff.policies.dp import DPCConfig, DPCPolicy, DPTConfig, DPTPolicy
 from mpdiff.policies.mpd import MPDConfig, MPDPolicy
 
@@ -18,7 +19,9 @@ POLICIES: dict[str, tuple[type[PolicyConfig], type[Policy]]] = {
     "beso": (BESOConfig, BESOPolicy),
     "dp_t": (DPTConfig, DPTPolicy),
     "dp_c": (DPCConfig, DPCPolicy),
+    "mpd_cm": (MPDConsistencyConfig, MPDConsistencyPolicy),  # made by `mpdiff distill` from an MPD run
 }
+PRESET_OF = {"mpd_cm": "mpd"}  # policies whose profiles are another's (the student has its teacher's sizes)
 
 
 def _lookup(name: str) -> tuple[type[PolicyConfig], type[Policy]]:
@@ -33,7 +36,8 @@ def policy_config(name: str, obs_dim: int, action_dim: int, preset: str = "paper
     config_cls, _ = _lookup(name)
     if preset not in PRESETS:
         raise InputError(f"preset: unknown preset {preset!r}; known: {', '.join(PRESETS)}")
-    values = merge(load_preset("policies.yaml")[name][preset], {"obs_dim": obs_dim, "action_dim": action_dim})
+    values = merge(load_preset("policies.yaml")[PRESET_OF.get(name, name)][preset],
+                   {"obs_dim": obs_dim, "action_dim": action_dim})
     return from_dict(config_cls, merge(values, _nested(overrides or {})))
 
 

@@ -1,0 +1,59 @@
+"""`mpdiff distill`: a one-step MPD from a trained MPD run (policies/consistency.py; issue 21).
+
+The student's run is an ordinary training run of policy `mpd_cm`: the teacher's data, dataset description,
+split seed (hence the same normaliser), network sizes and closed-loop checkpoint selection, its network and target
+network starting from the teacher's EMA weights. `mpdiff eval`, `mpdiff.load`, `mpdiff train --resume` and
+`mpdiff report` work on it as on any run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from mpdiff.config import dotted_to_nested, from_dict, merge, to_dict
+from mpdiff.errors import InputError
+from mpdiff.policies.base import Policy
+from mpdiff.policies.consistency import ConsistencyConfig
+from mpdiff.train import RunConfig, TrainConfig, load_run_config
+
+# The distillation's own budget; everything else is the teacher's. lr: a fine-tune of the teacher's weights.
+DISTILL_TRAIN = {"steps": 4000, "val_every": 500, "checkpoint_every": 500}
+DISTILL_OPTIM = {"lr": 1e-4, "warmup_steps": 100}
+
+
+def distill_config(teacher_run: str | Path, *, checkpoint: str = "best", steps: int | None = None,
+                   overrides: dict[str, Any] | None = None) -> RunConfig:
+    """The student's run config from the teacher's config.json. overrides: dotted keys, `train.*` for the loop,
+    `consistency.*` (ConsistencyConfig) and any other policy field (e.g. `optim.lr`)."""
+    teacher_run = Path(teacher_run).resolve()
+    teacher = load_run_config(teacher_run)
+    if teacher.policy_name != "mpd":
+        raise InputError(f"{teacher_run / 'config.json'}: a {teacher.policy_name} run; only MPD runs can be distilled")
+    if not (teacher_run / "checkpoints" / checkpoint).is_dir():
+        raise InputError(f"{teacher_run / 'checkpoints' / checkpoint}: missing; is the teacher trained?")
+    over = dotted_to_nested(overrides or {})
+    train_values = merge(merge(to_dict(teacher.train), DISTILL_TRAIN), over.pop("train", {}))
+    if steps is not None:
+        train_values["steps"] = steps
+    consistency = merge(to_dict(ConsistencyConfig()), {"teacher": str(teacher_run), "teacher_checkpoint": checkpoint})
+    policy = merge(merge(teacher.policy, {"optim": DISTILL_OPTIM, "consistency": consistency}), over)
+    from mpdiff.policies.registry import POLICIES
+
+    config_cls, _ = POLICIES["mpd_cm"]
+    policy_cfg = from_dict(config_cls, policy)  # validates the overrides
+    return dataclasses.replace(teacher, policy_name="mpd_cm", train=from_dict(TrainConfig, train_values, "train."),
+                               policy=to_dict(policy_cfg))
+
+
+def initialise_from_teacher(student: Policy) -> None:
+    """`initialise` for `mpdiff.train.train`: the student's network, target network and observation encoder <- the
+    teacher's EMA weights."""
+    teacher = student.teacher()
+    with torch.no_grad():
+        student.net.load_state_dict(teacher.net.state_dict())
+        student.target.load_state_dict(teacher.net.state_dict())
+        student.encoder.load_state_dict(teacher.encoder.state_dict())

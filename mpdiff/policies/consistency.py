@@ -1,0 +1,168 @@
+"""One-step MPD: consistency distillation of a trained MPD (issue 21; Song et al. 2023, FODMP's recipe for MPD).
+
+The student f(x, sigma) maps a noisy chunk at any level straight to a clean ProDMP trajectory, so sampling is one
+network call: f(sigma_max eps, sigma_max). It has MPD's network and ProDMP head; its parameters are
+
+    params = s(sigma) fit(x) + (1 - s(sigma)) P(x, sigma),   s(sigma) = sigma_d^2 / ((sigma - sigma_min)^2 + sigma_d^2)
+
+with P the teacher's parametrisation (MPD's c_skip fit + c_out F) around the student's network F, and fit the
+least-squares ProDMP of x. At sigma_min, s = 1 and f is the ProDMP nearest x (the boundary condition
+f(x, sigma_min) = x on the ProDMP manifold); elsewhere, with F initialised from the teacher's network, f starts as
+the teacher's denoiser. Every f is a ProDMP that starts at (init_pos, init_vel), as MPD's chunks do.
+
+Training (consistency distillation): a demonstrated chunk is noised to level sigma_{n+1} of N Karras levels, one
+step of the teacher's probability-flow ODE (Euler or Heun) takes it to sigma_n, and the student at sigma_{n+1} is
+regressed onto the target network (an EMA of the student, decay `target_decay`, no gradient) at sigma_n, the
+distance taken in trajectory space (the decoded chunks, normalised action units). The teacher is loaded from its
+run (`consistency.teacher`) when the loss first needs it, so `mpdiff train --resume` carries a distillation on.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from mpdiff.diffusion.karras import append_dims, sigmas_karras
+from mpdiff.errors import InputError
+from mpdiff.nets.conditions import conditions_by_level
+from mpdiff.policies.mpd import MPDConfig, MPDPolicy
+
+SOLVERS = ("euler", "heun")
+_TEACHERS: dict[tuple[str, str], MPDPolicy] = {}  # (run, checkpoint) -> the loaded teacher
+
+
+@dataclass(frozen=True)
+class ConsistencyConfig:
+    """Consistency distillation of an MPD teacher; `mpdiff distill` fills `teacher`."""
+
+    teacher: str = ""  # the teacher's run directory (an MPD run)
+    teacher_checkpoint: str = "best"
+    num_levels: int = 18  # N noise levels (Karras, rho 7) from sigma_min to sigma_max for the ODE steps
+    target_decay: float = 0.95  # EMA decay of the target network (Song et al. 2023: 0.95)
+    solver: str = "heun"  # the teacher's ODE step between adjacent levels: euler | heun (2 teacher calls)
+    sample_steps: int = 1  # network calls per chunk; > 1: multistep consistency sampling on the same levels
+
+    def __post_init__(self) -> None:
+        if self.num_levels < 2:
+            raise ValueError(f"consistency.num_levels must be >= 2, got {self.num_levels}")
+        if not 0.0 <= self.target_decay < 1.0:
+            raise ValueError(f"consistency.target_decay must be in [0, 1), got {self.target_decay}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"consistency.solver must be one of {SOLVERS}, got {self.solver!r}")
+        if not 1 <= self.sample_steps <= self.num_levels:
+            raise ValueError(f"consistency.sample_steps must be in [1, num_levels], got {self.sample_steps}")
+
+
+@dataclass(frozen=True)
+class MPDConsistencyConfig(MPDConfig):
+    """MPD's config (the teacher's) plus the distillation's."""
+
+    consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)
+
+
+class MPDConsistencyPolicy(MPDPolicy):
+    """The one-step student of an MPD teacher (see the module docstring)."""
+
+    config: MPDConsistencyConfig
+
+    def __init__(self, config: MPDConsistencyConfig) -> None:
+        super().__init__(config)
+        self.target = copy.deepcopy(self.net).requires_grad_(False)  # theta^-: saved, so that resume is exact
+        d, c = config.diffusion, config.consistency
+        self.register_buffer("levels", sigmas_karras(c.num_levels, d.sigma_min, d.sigma_max)[:-1].flip(0),
+                             persistent=False)  # (N,) float64, ascending: sigma_min .. sigma_max
+
+    def boundary_skip(self, sigma: Tensor) -> Tensor:
+        """s(sigma) (B,): 1 at sigma_min, towards 0 above sigma_data."""
+        d = self.config.diffusion
+        return d.sigma_data**2 / ((sigma - d.sigma_min) ** 2 + d.sigma_data**2)
+
+    def consistency(self, x: Tensor, sigma: Tensor, state: Tensor, init_pos: Tensor, init_vel: Tensor,
+                    net: torch.nn.Module | None = None, cond: list | None = None) -> tuple[Tensor, Tensor]:
+        """f(x, sigma): x (B, t_pred, D) noisy chunk at levels sigma (B,), state (B, t_obs, O') encoded
+        observations -> the clean chunk (B, t_pred, D), a ProDMP from (init_pos, init_vel), and its parameters
+        (B, P). `net` replaces the student's network (the target network)."""
+        own = self.net
+        if net is not None:
+            self.net = net
+        try:
+            _, params = self.denoise(x, sigma, state, init_pos, init_vel, cond)
+        finally:
+            self.net = own
+        s = append_dims(self.boundary_skip(sigma), 2)
+        params = s * self.prodmp.fit(x, init_pos, init_vel) + (1 - s) * params
+        return self.prodmp.decode(params, init_pos, init_vel), params
+
+    def teacher(self) -> MPDPolicy:
+        """The teacher's EMA policy, loaded from its run once (not part of this module's state)."""
+        if "_teacher" not in self.__dict__:
+            from mpdiff.agent import load
+
+            c = self.config.consistency
+            if not c.teacher:
+                raise InputError("consistency.teacher: no teacher run; distil with `mpdiff distill RUN --out DIR`")
+            key = (c.teacher, c.teacher_checkpoint)
+            if key not in _TEACHERS:  # shared with the trainer's EMA copy, which validates with it
+                teacher = load(c.teacher, checkpoint=c.teacher_checkpoint).policy
+                if not isinstance(teacher, MPDPolicy) or isinstance(teacher, MPDConsistencyPolicy):
+                    raise InputError(f"{c.teacher}: the teacher must be an MPD run")
+                _TEACHERS[key] = teacher.eval().requires_grad_(False)
+            self.__dict__["_teacher"] = _TEACHERS[key].to(self.levels.device)
+        return self.__dict__["_teacher"]
+
+    @torch.no_grad()
+    def update_target(self) -> None:
+        """theta^- <- mu theta^- + (1 - mu) theta."""
+        mu = self.config.consistency.target_decay
+        for target, online in zip(self.target.parameters(), self.net.parameters(), strict=True):
+            target.lerp_(online, 1.0 - mu)
+
+    def _ode_step(self, x: Tensor, sigma: Tensor, sigma_next: Tensor, state: Tensor, init_pos: Tensor,
+                  init_vel: Tensor) -> Tensor:
+        """One step of the teacher's probability-flow ODE dx/dsigma = (x - D(x; sigma)) / sigma from sigma to
+        sigma_next (B,) (Euler, or Heun's trapezoidal correction)."""
+        teacher = self.teacher()
+        h = append_dims(sigma_next - sigma, x.dim())
+        slope = (x - teacher.denoise(x, sigma, state, init_pos, init_vel)[0]) / append_dims(sigma, x.dim())
+        x_next = x + h * slope
+        if self.config.consistency.solver == "heun":
+            slope_next = ((x_next - teacher.denoise(x_next, sigma_next, state, init_pos, init_vel)[0])
+                          / append_dims(sigma_next, x.dim()))
+            x_next = x + h * 0.5 * (slope + slope_next)
+        return x_next
+
+    def _loss(self, batch: dict[str, Tensor], state: Tensor, generator: torch.Generator | None) -> Tensor:
+        if torch.is_grad_enabled():  # a training step (validation must not move the target)
+            self.update_target()
+        target = batch["action"][:, -self.config.t_pred:]
+        pos, vel = batch["init_pos"], batch["init_vel"]
+        B = target.shape[0]
+        n = torch.randint(0, len(self.levels) - 1, (B,), generator=generator, device=target.device)
+        sigma, sigma_up = self.levels[n].to(target.dtype), self.levels[n + 1].to(target.dtype)
+        noise = torch.randn(target.shape, generator=generator, device=target.device, dtype=target.dtype)
+        x_up = target + append_dims(sigma_up, target.dim()) * noise
+        with torch.no_grad():
+            x = self._ode_step(x_up, sigma_up, sigma, state, pos, vel)
+            aim, _ = self.consistency(x, sigma, state, pos, vel, net=self.target)
+        out, _ = self.consistency(x_up, sigma_up, state, pos, vel)
+        return (out - aim).pow(2).mean()
+
+    def _sample_params(self, state: Tensor, init_pos: Tensor, init_vel: Tensor,
+                       generator: torch.Generator | None) -> tuple[Tensor, Tensor]:
+        c, d = self.config, self.config.diffusion
+        steps = torch.linspace(len(self.levels) - 1, 0, c.consistency.sample_steps + 1)[:-1].round().long()
+        levels = self.levels[steps].to(state.dtype)  # sigma_max first
+        conds = conditions_by_level(self.net, levels, self.diffusion.scalings(levels)[3],
+                                    self._state(state, init_pos, init_vel))
+        shape = (state.shape[0], c.t_pred, c.action_dim)
+        chunk = params = None
+        for sigma in levels.tolist():
+            eps = torch.randn(shape, generator=generator, device=state.device, dtype=state.dtype)
+            # multistep sampling (Song et al. 2023, Alg. 1): re-noise the last estimate to the next level
+            x = eps * sigma if chunk is None else chunk + eps * (sigma**2 - d.sigma_min**2) ** 0.5
+            s = torch.full((shape[0],), sigma, device=state.device, dtype=state.dtype)
+            chunk, params = self.consistency(x, s, state, init_pos, init_vel, cond=conds.get(sigma))
+        return chunk, params

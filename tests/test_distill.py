@@ -1,0 +1,145 @@
+"""One-step MPD (policies/consistency.py, mpdiff distill): the boundary condition, the start from the teacher, the
+EMA target, the consistency loss, one network call per chunk, and the command from a teacher run to a student
+run that loads, resumes and predicts like any run."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import mpdiff
+from mpdiff.cli import main
+from mpdiff.distill import initialise_from_teacher
+
+
+def _write_demos(folder: Path, num: int = 6, steps: int = 40) -> Path:
+    """Smooth 2-D reaching demonstrations: the observation is the position, the action the next position."""
+    rng = np.random.default_rng(0)
+    for i in range(num):
+        goal = rng.uniform(-1, 1, 2)
+        t = np.linspace(0, 1, steps + 1)[:, None]
+        path = (goal * (3 * t**2 - 2 * t**3)).astype(np.float32)
+        demo = folder / f"demo_{i:03d}"
+        demo.mkdir(parents=True)
+        np.savez(demo / "obs.npz", path[:-1])
+        np.savez(demo / "action.npz", path[1:])
+    (folder / "dataset.yaml").write_text("dt: 0.1\nobs_keys: [obs]\naction_key: action\n")
+    return folder
+
+
+@pytest.fixture(scope="module")
+def teacher(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    base = tmp_path_factory.mktemp("distill")
+    data = _write_demos(base / "data")
+    run = base / "teacher"
+    assert main(["train", "--data", str(data), "--policy", "mpd", "--preset", "tiny", "--steps", "30",
+                 "--out", str(run), "--no-progress", "--train.val_every=10"]) == 0
+    return run
+
+
+def test_at_sigma_min_the_student_is_the_prodmp_nearest_its_input_whatever_the_network() -> None:
+    torch.manual_seed(0)
+    student = mpdiff.make_policy("mpd_cm", obs_dim=3, action_dim=2, preset="tiny").eval()
+    x, state = torch.randn(4, 12, 2), torch.randn(4, student.config.t_obs, 3)
+    pos, vel = torch.randn(4, 2), torch.randn(4, 2)
+    sigma_min = torch.full((4,), student.config.diffusion.sigma_min)
+    nearest = student.prodmp.decode(student.prodmp.fit(x, pos, vel), pos, vel)
+    with torch.no_grad():
+        before, _ = student.consistency(x, sigma_min, state, pos, vel)
+        for p in student.net.parameters():
+            p.normal_()
+        after, _ = student.consistency(x, sigma_min, state, pos, vel)
+        far, _ = student.consistency(x, sigma_min * 40, state, pos, vel)
+    torch.testing.assert_close(before, nearest, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(after, nearest, rtol=1e-5, atol=1e-5)
+    assert (far - nearest).abs().max() > 1e-2  # away from sigma_min the network speaks
+
+
+def test_the_target_network_is_an_ema_of_the_student() -> None:
+    student = mpdiff.make_policy("mpd_cm", obs_dim=3, action_dim=2, preset="tiny",
+                                 overrides={"consistency.target_decay": 0.9})
+    with torch.no_grad():
+        for p in student.net.parameters():
+            p.add_(1.0)
+    old = [p.clone() for p in student.target.parameters()]
+    student.update_target()
+    for t, o, p in zip(student.target.parameters(), old, student.net.parameters(), strict=True):
+        torch.testing.assert_close(t, 0.9 * o + 0.1 * p)
+    assert not any(p.requires_grad for p in student.target.parameters())
+    assert all(p.requires_grad for p in student.net.parameters())
+
+
+def test_student_starts_from_the_teacher_and_samples_with_one_network_call(teacher: Path) -> None:
+    from mpdiff.distill import distill_config
+
+    cfg = distill_config(teacher)
+    assert cfg.policy_name == "mpd_cm" and cfg.policy["consistency"]["teacher"] == str(teacher.resolve())
+    student = mpdiff.policies.registry.build_policy("mpd_cm", mpdiff.policies.registry.from_dict(
+        mpdiff.policies.registry.POLICIES["mpd_cm"][0], cfg.policy))
+    initialise_from_teacher(student)
+    t = student.teacher()
+    for name, value in t.net.state_dict().items():
+        assert torch.equal(student.net.state_dict()[name], value)
+        assert torch.equal(student.target.state_dict()[name], value)
+    calls = []
+    student.net.register_forward_hook(lambda *_: calls.append(1))
+    obs, pos, vel = torch.randn(2, student.config.t_obs, 2), torch.randn(2, 2), torch.zeros(2, 2)
+    chunk = student.predict(obs, pos, vel, generator=torch.Generator().manual_seed(0))
+    assert chunk.shape == (2, 12, 2) and len(calls) == 1
+    params = student.predict_params(obs, pos, vel, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(student.prodmp.decode(params, pos, vel), chunk)
+
+
+def test_the_consistency_loss_trains_and_validation_leaves_the_target_alone(teacher: Path) -> None:
+    from mpdiff.config import from_dict
+    from mpdiff.data.toy import bimodal_batch
+    from mpdiff.distill import distill_config
+    from mpdiff.policies.registry import POLICIES, build_policy
+
+    cfg = distill_config(teacher)
+    student = build_policy("mpd_cm", from_dict(POLICIES["mpd_cm"][0], cfg.policy))
+    initialise_from_teacher(student)
+    c = student.config
+    g = torch.Generator().manual_seed(0)
+    batch = bimodal_batch(32, c.t_obs, c.t_pred, c.dt, g)
+    target = [p.clone() for p in student.target.parameters()]
+    with torch.no_grad():
+        student.compute_loss(batch, generator=torch.Generator().manual_seed(1))
+    assert all(torch.equal(a, b) for a, b in zip(target, student.target.parameters(), strict=True))
+    # a small gradient step lowers the loss of the same batch, levels and noise (a descent direction)
+    losses = []
+    for _ in range(2):
+        loss = student.compute_loss(batch, generator=torch.Generator().manual_seed(1))
+        student.zero_grad()
+        loss.backward()
+        with torch.no_grad():
+            for p in student.net.parameters():
+                p.sub_(1e-2 * p.grad)
+        losses.append(loss.item())
+    assert np.isfinite(losses).all() and 0 < losses[1] < losses[0]
+    assert all(p.grad is None for p in student.target.parameters())  # no gradient through the target
+
+
+def test_distill_command_writes_a_run_that_loads_resumes_and_predicts(teacher: Path, tmp_path: Path,
+                                                                      capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "student"
+    args = ["distill", str(teacher), "--out", str(out), "--steps", "4", "--no-progress", "--train.checkpoint_every=2",
+            "--train.val_every=2"]
+    assert main(args) == 0
+    config = json.loads((out / "config.json").read_text())
+    assert config["policy_name"] == "mpd_cm" and config["train"]["steps"] == 4
+    # the same split and normaliser as the teacher's
+    assert (out / "normalizer.json").read_text() == (teacher / "normalizer.json").read_text()
+    agent = mpdiff.load(out, checkpoint="last")
+    assert type(agent.policy).__name__ == "MPDConsistencyPolicy"
+    obs = torch.randn(1, agent.policy.config.t_obs, 2)
+    assert agent.policy.predict(obs, torch.zeros(1, 2), torch.zeros(1, 2)).shape == (1, 12, 2)
+    # again with more steps: resumes from `last`
+    assert main([*args[:5], "6", *args[6:]]) == 0
+    assert "(resumed)" in capsys.readouterr().out
+    assert json.loads((out / "checkpoints" / "last" / "state.json").read_text())["step"] == 6
+    # an MPD run only
+    student_of_student = main(["distill", str(out), "--out", str(tmp_path / "s2"), "--no-progress"])
+    assert student_of_student == 2
