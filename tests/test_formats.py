@@ -257,8 +257,6 @@ def test_camera_frames_round_trip(to: str, root: Path, with_camera: Path) -> Non
         assert duration == pytest.approx(sum(len(d) for d in original.demos) / 30, abs=0.05)
 
 
-@pytest.mark.xfail(strict=True, raises=KeyError, reason="the image encoders are a torch ModuleDict keyed by camera "
-                   "name, which cannot hold LeRobot's dotted names (observation.images.rgb); mpdiff/nets/resnet.py")
 def test_train_on_lerobot_camera_frames(root: Path, with_camera: Path, capsys: pytest.CaptureFixture) -> None:
     out = root / "camera_train_lerobot"
     assert main(["convert", str(with_camera), str(out), "--to", "lerobot", "--no-progress"]) == 0
@@ -555,3 +553,18 @@ def test_a_missing_extra_names_the_install_command(monkeypatch: pytest.MonkeyPat
     with pytest.raises(ImportError, match=r'pip install "mpdiff\[formats\]"'):
         formats.read(copies["zarr"])
     one_error_line(capsys, ["info", str(copies["zarr"])], "needs zarr", 'pip install "mpdiff[formats]"')
+
+
+def test_eval_finds_the_training_demos_of_a_run_trained_on_another_format(copies: dict[str, Path],
+                                                                           root: Path) -> None:
+    # mpdiff eval measures the motion metrics relative to the run's own training demonstrations
+    import mpdiff
+    from mpdiff.eval.evaluate import demo_metrics
+    from mpdiff.tasks import task_view
+
+    run = root / "run_eval_zarr"
+    assert main(["train", "--data", str(copies["zarr"]), "--format", "zarr", "--out", str(run), *TRAIN]) == 0
+    agent = mpdiff.load(run, checkpoint="last")
+    out, paths = demo_metrics(agent, json.loads((run / "config.json").read_text()), task_view("oa"), 6, None, run)
+    assert "error" not in out, out
+    assert out["used"] == 7 and out["metrics"]["path_length"] > 0 and len(paths) >= 7  # 8 demos, 1 validation

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from mpdiff.agent import Agent, load
+from mpdiff.data import formats
 from mpdiff.data.demos import load_demos
 from mpdiff.data.windows import split_demos
 from mpdiff.envs.base import CAMERA_SIZE
@@ -80,8 +81,13 @@ def demo_metrics(agent: Agent, run: dict, view: TaskView, t_act: int, per_step: 
     num, seed = run.get("num_demos"), run["train"]["seed"]
     keys = sorted(set(view.needs) | set(agent.spec.stored_keys))
     data, tried = run_data(run_dir, run["data"])
+    fmt = run.get("data_format") or "npz"  # a run trained straight from another library's format (mpdiff convert)
     try:
-        demos = load_demos(data, keys, (), num)
+        if fmt == "npz":
+            demos = load_demos(data, keys, (), num)
+        else:
+            source = formats.read(data, fmt, num_demos=num, mask=run.get("data_filter"))
+            demos = formats.select(source.demos, keys, ())
     except InputError as e:
         return {"data": str(data), "error": str(e) + (f" (tried {', '.join(tried)})" if len(tried) > 1 else "")}, {}
     train, _ = split_demos(demos, agent.spec.val_fraction, seed)

@@ -94,6 +94,11 @@ class ImageEncoder(nn.Module):
         return self.out(self.softmax(self.keypoints(self.trunk(frames))).flatten(1))
 
 
+def _slot(key: str) -> str:
+    """A camera key as a module name: torch's ModuleDict takes no dots (LeRobot's observation.images.top)."""
+    return key.replace(".", "__")
+
+
 class FrameTokens(nn.Module):
     """Transformer policies: each step's frames encoded on their own, one network per camera, concatenated with
     the step's state features into one token per step. images {key: (B, t_obs, 3, H, W)}, obs (B, t_obs, O)
@@ -103,13 +108,13 @@ class FrameTokens(nn.Module):
                  features: int = 128, width: int = 64) -> None:
         super().__init__()
         self.image_keys = tuple(image_keys)
-        self.nets = nn.ModuleDict({k: ImageEncoder(3, keypoints, features, width) for k in self.image_keys})
+        self.nets = nn.ModuleDict({_slot(k): ImageEncoder(3, keypoints, features, width) for k in self.image_keys})
         self.obs_dim, self.t_obs = obs_dim, t_obs
         self.out_dim = obs_dim + len(self.image_keys) * features
 
     def forward(self, obs: Tensor, images: dict[str, Tensor]) -> Tensor:
         B, T = obs.shape[:2]
-        tokens = [self.nets[k](images[k].flatten(0, 1)).reshape(B, T, -1) for k in self.image_keys]
+        tokens = [self.nets[_slot(k)](images[k].flatten(0, 1)).reshape(B, T, -1) for k in self.image_keys]
         return torch.cat([obs, *tokens], dim=-1)
 
 
@@ -122,11 +127,11 @@ class StackedFrames(nn.Module):
                  features: int = 128, width: int = 64) -> None:
         super().__init__()
         self.image_keys = tuple(image_keys)
-        self.nets = nn.ModuleDict({k: ImageEncoder(3 * t_obs, keypoints, features, width)
+        self.nets = nn.ModuleDict({_slot(k): ImageEncoder(3 * t_obs, keypoints, features, width)
                                    for k in self.image_keys})
         self.obs_dim, self.t_obs = obs_dim, t_obs
         self.out_dim = t_obs * obs_dim + len(self.image_keys) * features
 
     def forward(self, obs: Tensor, images: dict[str, Tensor]) -> Tensor:
-        vectors = [self.nets[k](images[k].flatten(1, 2)) for k in self.image_keys]
+        vectors = [self.nets[_slot(k)](images[k].flatten(1, 2)) for k in self.image_keys]
         return torch.cat([obs.flatten(1), *vectors], dim=-1)
