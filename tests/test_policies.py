@@ -334,3 +334,24 @@ def test_predict_then_train_on_a_fresh_policy(name: str) -> None:
     policy.predict(batch["obs"], batch["init_pos"], batch["init_vel"])
     policy.compute_loss(batch).backward()
     assert all(p.grad is not None for p in policy.parameters() if p.requires_grad)
+
+
+@pytest.mark.parametrize("name", ["mpd", "beso", "dp_t"])
+def test_the_functional_inference_block_equals_the_module_block(name: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    # DecoderBlock._infer (eval mode) skips dropout and module calls for speed; it must give exactly what the
+    # modules give, for the same noise.
+    from mpdiff.nets.transformer import DecoderBlock
+
+    torch.manual_seed(0)
+    policy = mpdiff.make_policy(name, obs_dim=3, action_dim=2, preset="cpu").eval()
+    obs, pos, vel = torch.randn(2, policy.config.t_obs, 3), torch.randn(2, 2), torch.randn(2, 2)
+    fast = policy.predict(obs, pos, vel, generator=torch.Generator().manual_seed(1))
+
+    def modules(self, x, residual, kv, mask, last_only):  # noqa: ANN001, ANN202 - the block's module path
+        x = residual + self.drop(self.self_attn(self.ln_self(x), last_only))
+        x = x + self.drop(self.cross_attn(self.ln_cross(x), kv, mask))
+        return x + self.drop(self.mlp(self.ln_mlp(x)))
+
+    monkeypatch.setattr(DecoderBlock, "_infer", modules)
+    torch.testing.assert_close(policy.predict(obs, pos, vel, generator=torch.Generator().manual_seed(1)), fast,
+                               rtol=1e-5, atol=1e-6)

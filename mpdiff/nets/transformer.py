@@ -140,6 +140,8 @@ class DecoderBlock(nn.Module):
         modulation (B, 6 E) -> (B, T, E), or (B, 1, E) for the last token alone."""
         residual = x[:, -1:] if last_only else x
         mask = memory_mask[-1:] if last_only and memory_mask is not None else memory_mask
+        if not self.training and not self.adaln:
+            return self._infer(x, residual, kv, mask, last_only)
         if not self.adaln:
             x = residual + self.drop(self.self_attn(self.ln_self(x), last_only))
             x = x + self.drop(self.cross_attn(self.ln_cross(x), kv, mask))
@@ -149,6 +151,24 @@ class DecoderBlock(nn.Module):
         x = residual + gate_a * self.drop(self.self_attn(self.ln_self(x) * (1 + scale_a) + shift_a, last_only))
         x = x + self.drop(self.cross_attn(self.ln_cross(x), tuple(kv), mask))
         return x + gate_m * self.drop(self.mlp(self.ln_mlp(x) * (1 + scale_m) + shift_m))
+
+
+    def _infer(self, x: Tensor, residual: Tensor, kv: tuple[Tensor, ...], mask: Tensor | None,
+               last_only: bool) -> Tensor:
+        """`forward` in eval mode without adaln, written with torch.nn.functional: no dropout and no module calls
+        (a dozen per block, which cost as much as the small matrix products at batch 1), the same kernels and so
+        the same numbers."""
+        B, T, E = x.shape
+        sa, ln1, ln2, ln3, fc1, fc2 = self.self_attn, self.ln_self, self.ln_cross, self.ln_mlp, self.mlp[0], self.mlp[3]
+        h = F.layer_norm(x, (E,), ln1.weight, ln1.bias, ln1.eps)
+        q, k, v = F.linear(h, sa.qkv.weight, sa.qkv.bias).view(B, T, 3, sa.n_heads, -1).permute(2, 0, 3, 1, 4)
+        if last_only:
+            q = q[:, :, -1:]
+        y = F.scaled_dot_product_attention(q, k, v, is_causal=sa.causal and not last_only)
+        x = residual + F.linear(y.transpose(1, 2).reshape(B, q.shape[2], E), sa.proj.weight, sa.proj.bias)
+        x = x + self.cross_attn.forward(F.layer_norm(x, (E,), ln2.weight, ln2.bias, ln2.eps), kv, mask)
+        h = F.gelu(F.linear(F.layer_norm(x, (E,), ln3.weight, ln3.bias, ln3.eps), fc1.weight, fc1.bias))
+        return x + F.linear(h, fc2.weight, fc2.bias)
 
 
 class CausalTransformer(nn.Module):
