@@ -80,7 +80,7 @@ def test_latency_writes_a_table_and_json(tmp_path, capsys) -> None:
     assert "machine:" in table and "mpd predict" in table and "ProDMP dense decode (1200 samples)" in table
     data = json.loads(out.read_text())
     assert [r["what"] for r in data["rows"]][-1] == "mpd predict"
-    assert all(r["median_ms"] > 0 and r["p95_ms"] >= r["median_ms"] for r in data["rows"])
+    assert all(0 < r["min_ms"] <= r["median_ms"] <= r["p95_ms"] <= r["max_ms"] for r in data["rows"])
     assert data["machine"]["cores"] >= 1
 
 

@@ -14,7 +14,8 @@ from mpdiff.prodmp import ProDMP
 
 def time_calls(fn: Callable[[], object], calls: int = 200, warmup: int = 20,
                device: torch.device | None = None) -> dict:
-    """Wall-clock time of `fn()`; CUDA work is synchronised after each call. Returns median_ms, p95_ms, calls."""
+    """Wall-clock time of `fn()`; CUDA work is synchronised after each call. Returns min_ms, median_ms, p95_ms,
+    max_ms and calls."""
     if calls < 1:
         raise ValueError(f"calls must be >= 1, got {calls}")
     sync = torch.cuda.synchronize if device is not None and device.type == "cuda" else (lambda: None)
@@ -28,8 +29,8 @@ def time_calls(fn: Callable[[], object], calls: int = 200, warmup: int = 20,
         sync()
         times.append((time.perf_counter() - start) * 1e3)
     times.sort()
-    return {"median_ms": statistics.median(times), "p95_ms": times[min(len(times) - 1, int(0.95 * len(times)))],
-            "calls": calls}
+    return {"min_ms": times[0], "median_ms": statistics.median(times),
+            "p95_ms": times[min(len(times) - 1, int(0.95 * len(times)))], "max_ms": times[-1], "calls": calls}
 
 
 def policy_latency(name: str, preset: str, obs_dim: int, action_dim: int, *, calls: int = 200, warmup: int = 20,
@@ -73,9 +74,10 @@ def format_table(rows: list[dict], machine: dict) -> str:
             f"({machine['torch_threads']} threads), load average {machine.get('load_average')}, "
             f"device {machine['device']}"
             + (f" ({machine['gpu']})" if machine.get("gpu") else ""))
-    columns = f"{'what':<38} {'preset':<6} {'steps':>5} {'params':>10} {'median ms':>10} {'p95 ms':>9} {'calls':>6}"
+    columns = (f"{'what':<38} {'preset':<6} {'steps':>5} {'params':>10} {'min ms':>9} {'median ms':>10} {'p95 ms':>9}"
+               f" {'max ms':>9} {'calls':>6}")
     lines = [head, columns]
     for r in rows:
-        lines.append(f"{r['what']:<38} {r['preset']:<6} {r['steps']!s:>5} {r['params']:>10,} "
-                     f"{r['median_ms']:>10.3f} {r['p95_ms']:>9.3f} {r['calls']:>6}")
+        lines.append(f"{r['what']:<38} {r['preset']:<6} {r['steps']!s:>5} {r['params']:>10,} {r['min_ms']:>9.3f} "
+                     f"{r['median_ms']:>10.3f} {r['p95_ms']:>9.3f} {r['max_ms']:>9.3f} {r['calls']:>6}")
     return "\n".join(lines)
