@@ -72,8 +72,10 @@ class MPDConsistencyPolicy(MPDPolicy):
         super().__init__(config)
         self.target = copy.deepcopy(self.net).requires_grad_(False)  # theta^-: saved, so that resume is exact
         d, c = config.diffusion, config.consistency
-        self.register_buffer("levels", sigmas_karras(c.num_levels, d.sigma_min, d.sigma_max)[:-1].flip(0),
-                             persistent=False)  # (N,) float64, ascending: sigma_min .. sigma_max
+        levels = sigmas_karras(c.num_levels, d.sigma_min, d.sigma_max)[:-1].flip(0)  # (N,) ascending, float64
+        self.register_buffer("levels", levels, persistent=False)
+        steps = torch.linspace(len(levels) - 1, 0, c.sample_steps + 1)[:-1].round().long()
+        self.register_buffer("sample_levels", levels[steps], persistent=False)  # sigma_max first
 
     def boundary_skip(self, sigma: Tensor) -> Tensor:
         """s(sigma) (B,): 1 at sigma_min, towards 0 above sigma_data."""
@@ -89,7 +91,7 @@ class MPDConsistencyPolicy(MPDPolicy):
         if net is not None:
             self.net = net
         try:
-            _, params = self.denoise(x, sigma, state, init_pos, init_vel, cond)
+            params = self.denoised_params(x, sigma, state, init_pos, init_vel, cond)
         finally:
             self.net = own
         s = append_dims(self.boundary_skip(sigma), 2)
@@ -153,10 +155,11 @@ class MPDConsistencyPolicy(MPDPolicy):
     def _sample_params(self, state: Tensor, init_pos: Tensor, init_vel: Tensor,
                        generator: torch.Generator | None) -> tuple[Tensor, Tensor]:
         c, d = self.config, self.config.diffusion
-        steps = torch.linspace(len(self.levels) - 1, 0, c.consistency.sample_steps + 1)[:-1].round().long()
-        levels = self.levels[steps].to(state.dtype)  # sigma_max first
-        conds = conditions_by_level(self.net, levels, self.diffusion.scalings(levels)[3],
-                                    self._state(state, init_pos, init_vel))
+        levels = self.sample_levels.to(state.dtype)
+        # For one call the plain condition is faster than the batched, absorbed one (interleaved A/B: cpu 4.4
+        # against 5.0 ms, paper 10.3 against 11.3 ms); for several, precomputing them all pays as in MPD.
+        conds = {} if len(levels) == 1 else conditions_by_level(self.net, levels, self.diffusion.scalings(levels)[3],
+                                                                 self._state(state, init_pos, init_vel))
         shape = (state.shape[0], c.t_pred, c.action_dim)
         chunk = params = None
         for sigma in levels.tolist():

@@ -116,13 +116,19 @@ class MPDPolicy(Policy):
         `cond` is the network's precomputed condition for (sigma, state), if any.
 
         Returns the denoised chunk (B, t_pred, D) and the ProDMP parameters (B, P)."""
+        params = self.denoised_params(x, sigma, state, init_pos, init_vel, cond)
+        return self.prodmp.decode(params, init_pos, init_vel), params
+
+    def denoised_params(self, x: Tensor, sigma: Tensor, state: Tensor, init_pos: Tensor, init_vel: Tensor,
+                        cond: Cond | None = None) -> Tensor:
+        """The ProDMP parameters (B, P) of D(x; sigma), arguments as `denoise`'s."""
         if cond is None:  # the precomputed condition already holds the state
             state = self._state(state, init_pos, init_vel)
         c_skip, c_out, c_in, c_noise = self.diffusion.scalings(sigma)
         params = append_dims(c_out, 2) * self.net(append_dims(c_in, x.dim()) * x, c_noise, state, cond=cond)
         if self.config.precond == "edm":  # the skip lives in parameter space, so D stays a ProDMP
             params = params + append_dims(c_skip, 2) * self.prodmp.fit(x, init_pos, init_vel)
-        return self.prodmp.decode(params, init_pos, init_vel), params
+        return params
 
     def _state(self, state: Tensor, init_pos: Tensor, init_vel: Tensor) -> Tensor:
         """The network's condition tokens (B, t_obs, O'): the encoded observations, with condition_on_init also
