@@ -1,0 +1,80 @@
+"""Interleaved A/B of one inference change at batch 1 (issue 21): both variants in one process, blocks of calls
+alternating, so that a VM whose speed drifts within minutes judges both alike.
+
+    python benchmarks/latency_ab.py CHANGE POLICY PRESET [--blocks 20] [--calls 10] [--threads 2]
+
+CHANGE: packed (nets/packed.py's oneDNN convolutions, on/off), functional (DecoderBlock._infer against the
+module path), absorbed (the one-step MPD's batched absorbed condition against the plain one). Prints the largest
+output difference between the variants for the same noise and each variant's median and minimum in ms.
+"""
+
+import argparse
+import statistics
+import time
+
+import torch
+
+import mpdiff.policies.consistency as consistency
+from mpdiff.nets import packed
+from mpdiff.nets.transformer import DecoderBlock
+from mpdiff.policies.registry import make_policy
+
+
+def _module_block(self, x, residual, kv, mask, last_only):  # noqa: ANN001, ANN202 - the block's module path
+    x = residual + self.drop(self.self_attn(self.ln_self(x), last_only))
+    x = x + self.drop(self.cross_attn(self.ln_cross(x), kv, mask))
+    return x + self.drop(self.mlp(self.ln_mlp(x)))
+
+
+def variants(change: str) -> dict:
+    """name -> a function that switches to that variant."""
+    if change == "packed":
+        return {"plain": lambda: setattr(packed, "ENABLED", False), "packed": lambda: setattr(packed, "ENABLED", True)}
+    if change == "functional":
+        fast = DecoderBlock._infer
+        return {"modules": lambda: setattr(DecoderBlock, "_infer", _module_block),
+                "functional": lambda: setattr(DecoderBlock, "_infer", fast)}
+    if change == "absorbed":
+        batched = consistency.conditions_by_level
+        return {"absorbed": lambda: setattr(consistency, "conditions_by_level", batched),
+                "plain": lambda: setattr(consistency, "conditions_by_level", lambda *a, **k: {})}
+    raise SystemExit(f"unknown change {change!r}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("change", choices=("packed", "functional", "absorbed"))
+    parser.add_argument("policy")
+    parser.add_argument("preset")
+    parser.add_argument("--blocks", type=int, default=20)
+    parser.add_argument("--calls", type=int, default=10)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    policy = make_policy(args.policy, 16, 4, args.preset).eval()
+    obs, pos, vel = torch.randn(1, policy.config.t_obs, 16), torch.randn(1, 4), torch.randn(1, 4)
+    switch = variants(args.change)
+    outs = {}
+    for name, use in switch.items():
+        use()
+        outs[name] = policy.predict(obs, pos, vel, generator=torch.Generator().manual_seed(1))
+    a, b = outs.values()
+    print(f"largest output difference: {(a - b).abs().max().item():.2e}")
+    times: dict[str, list[float]] = {name: [] for name in switch}
+    g = torch.Generator().manual_seed(0)
+    for block in range(args.blocks):
+        for name in (list(switch) if block % 2 else list(switch)[::-1]):
+            switch[name]()
+            policy.predict(obs, pos, vel, generator=g)
+            for _ in range(args.calls):
+                start = time.perf_counter()
+                policy.predict(obs, pos, vel, generator=g)
+                times[name].append((time.perf_counter() - start) * 1e3)
+    for name, t in times.items():
+        print(f"{args.policy} {args.preset} {name}: median {statistics.median(t):.2f} ms, min {min(t):.2f} ms "
+              f"({len(t)} calls, {torch.get_num_threads()} threads)")
+
+
+if __name__ == "__main__":
+    main()
