@@ -143,3 +143,15 @@ def test_distill_command_writes_a_run_that_loads_resumes_and_predicts(teacher: P
     # an MPD run only
     student_of_student = main(["distill", str(out), "--out", str(tmp_path / "s2"), "--no-progress"])
     assert student_of_student == 2
+
+
+def test_the_boundary_skip_has_its_width() -> None:
+    d = {}
+    for w in (0.0, 0.05):
+        student = mpdiff.make_policy("mpd_cm", obs_dim=3, action_dim=2, preset="tiny",
+                                     overrides={"consistency.boundary_sigma": w})
+        sigma = torch.tensor([0.05, 0.1, 1.0, 10.0])
+        d[w] = student.boundary_skip(sigma)
+        width = w or student.config.diffusion.sigma_data
+        torch.testing.assert_close(d[w], width**2 / ((sigma - 0.05) ** 2 + width**2))
+    assert d[0.0][0] == d[0.05][0] == 1.0 and d[0.05][2] < 0.01 < d[0.0][2]  # the narrow one lets F speak at 1

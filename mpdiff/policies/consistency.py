@@ -3,12 +3,13 @@
 The student f(x, sigma) maps a noisy chunk at any level straight to a clean ProDMP trajectory, so sampling is one
 network call: f(sigma_max eps, sigma_max). It has MPD's network and ProDMP head; its parameters are
 
-    params = s(sigma) fit(x) + (1 - s(sigma)) P(x, sigma),   s(sigma) = sigma_d^2 / ((sigma - sigma_min)^2 + sigma_d^2)
+    params = s(sigma) fit(x) + (1 - s(sigma)) P(x, sigma),   s(sigma) = w^2 / ((sigma - sigma_min)^2 + w^2)
 
-with P the teacher's parametrisation (MPD's c_skip fit + c_out F) around the student's network F, and fit the
-least-squares ProDMP of x. At sigma_min, s = 1 and f is the ProDMP nearest x (the boundary condition
-f(x, sigma_min) = x on the ProDMP manifold); elsewhere, with F initialised from the teacher's network, f starts as
-the teacher's denoiser. Every f is a ProDMP that starts at (init_pos, init_vel), as MPD's chunks do.
+with P the teacher's parametrisation (MPD's c_skip fit + c_out F) around the student's network F, fit the
+least-squares ProDMP of x, and w = sigma_data (Song et al.'s c_skip) or `boundary_sigma`. At sigma_min, s = 1 and
+f is the ProDMP nearest x (the boundary condition f(x, sigma_min) = x on the ProDMP manifold); above w, with F
+initialised from the teacher's network, f starts as the teacher's denoiser. Every f is a ProDMP that starts at
+(init_pos, init_vel), as MPD's chunks do.
 
 Training (consistency distillation): a demonstrated chunk is noised to level sigma_{n+1} of N Karras levels, one
 step of the teacher's probability-flow ODE (Euler or Heun) takes it to sigma_n, and the student at sigma_{n+1} is
@@ -44,6 +45,7 @@ class ConsistencyConfig:
     target_decay: float = 0.95  # EMA decay of the target network (Song et al. 2023: 0.95)
     solver: str = "heun"  # the teacher's ODE step between adjacent levels: euler | heun (2 teacher calls)
     sample_steps: int = 1  # network calls per chunk; > 1: multistep consistency sampling on the same levels
+    boundary_sigma: float = 0.0  # width w of the boundary skip s(sigma) (0: diffusion.sigma_data, Song et al.'s)
 
     def __post_init__(self) -> None:
         if self.num_levels < 2:
@@ -52,6 +54,8 @@ class ConsistencyConfig:
             raise ValueError(f"consistency.target_decay must be in [0, 1), got {self.target_decay}")
         if self.solver not in SOLVERS:
             raise ValueError(f"consistency.solver must be one of {SOLVERS}, got {self.solver!r}")
+        if self.boundary_sigma < 0:
+            raise ValueError(f"consistency.boundary_sigma must be >= 0, got {self.boundary_sigma}")
         if not 1 <= self.sample_steps <= self.num_levels:
             raise ValueError(f"consistency.sample_steps must be in [1, num_levels], got {self.sample_steps}")
 
@@ -78,9 +82,10 @@ class MPDConsistencyPolicy(MPDPolicy):
         self.register_buffer("sample_levels", levels[steps], persistent=False)  # sigma_max first
 
     def boundary_skip(self, sigma: Tensor) -> Tensor:
-        """s(sigma) (B,): 1 at sigma_min, towards 0 above sigma_data."""
+        """s(sigma) = w^2 / ((sigma - sigma_min)^2 + w^2) (B,): 1 at sigma_min, towards 0 above w."""
         d = self.config.diffusion
-        return d.sigma_data**2 / ((sigma - d.sigma_min) ** 2 + d.sigma_data**2)
+        w = self.config.consistency.boundary_sigma or d.sigma_data
+        return w**2 / ((sigma - d.sigma_min) ** 2 + w**2)
 
     def consistency(self, x: Tensor, sigma: Tensor, state: Tensor, init_pos: Tensor, init_vel: Tensor,
                     net: torch.nn.Module | None = None, cond: list | None = None) -> tuple[Tensor, Tensor]:
