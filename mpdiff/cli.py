@@ -399,7 +399,7 @@ def _add_distill(sub: argparse._SubParsersAction) -> None:
     di.add_argument("teacher", metavar="RUN_DIR", help="the teacher: a trained MPD run directory")
     di.add_argument("--out", required=True, metavar="RUN_DIR",
                     help="the student's run directory (resumed when it already holds this distillation)")
-    di.add_argument("--checkpoint", default="best", metavar="NAME", help="the teacher's checkpoint (best or last)")
+    di.add_argument("--checkpoint", default="last", metavar="NAME", help="the teacher's checkpoint (last or best)")
     di.add_argument("--steps", type=_positive_int, default=None, metavar="N",
                     help="optimiser steps of the distillation (default 4000)")
     di.add_argument("--device", default="auto", metavar="DEV", help="auto (cuda when present), cpu or cuda")

@@ -21,11 +21,12 @@ from mpdiff.policies.consistency import ConsistencyConfig
 from mpdiff.train import RunConfig, TrainConfig, load_run_config
 
 # The distillation's own budget; everything else is the teacher's. lr: a fine-tune of the teacher's weights.
+# The recipe measured in docs/experiments/distillation.md (BTM: 98/100 against the teacher's 100/100).
 DISTILL_TRAIN = {"steps": 4000, "val_every": 500, "checkpoint_every": 500}
-DISTILL_OPTIM = {"lr": 1e-4, "warmup_steps": 100}
+DISTILL_OPTIM = {"lr": 2e-4, "warmup_steps": 100}
 
 
-def distill_config(teacher_run: str | Path, *, checkpoint: str = "best", steps: int | None = None,
+def distill_config(teacher_run: str | Path, *, checkpoint: str = "last", steps: int | None = None,
                    overrides: dict[str, Any] | None = None) -> RunConfig:
     """The student's run config from the teacher's config.json. overrides: dotted keys, `train.*` for the loop,
     `consistency.*` (ConsistencyConfig) and any other policy field (e.g. `optim.lr`)."""

@@ -40,12 +40,14 @@ class ConsistencyConfig:
     """Consistency distillation of an MPD teacher; `mpdiff distill` fills `teacher`."""
 
     teacher: str = ""  # the teacher's run directory (an MPD run)
-    teacher_checkpoint: str = "best"
+    teacher_checkpoint: str = "last"
     num_levels: int = 18  # N noise levels (Karras, rho 7) from sigma_min to sigma_max for the ODE steps
-    target_decay: float = 0.95  # EMA decay of the target network (Song et al. 2023: 0.95)
+    target_decay: float = 0.0  # EMA decay of the target network (Song et al. 2023: 0.95; 0: the online network,
+    # as improved consistency training; on BTM 0 with boundary_sigma 0.05 gave 98/100, see distillation.md)
     solver: str = "heun"  # the teacher's ODE step between adjacent levels: euler | heun (2 teacher calls)
     sample_steps: int = 1  # network calls per chunk; > 1: multistep consistency sampling on the same levels
-    boundary_sigma: float = 0.0  # width w of the boundary skip s(sigma) (0: diffusion.sigma_data, Song et al.'s)
+    boundary_sigma: float = 0.05  # width w of the boundary skip s(sigma) (0: diffusion.sigma_data, Song et al.'s;
+    # 0.05 lets the student start as the teacher's denoiser above 2 sigma_min: 98 against 91-93/100 on BTM)
 
     def __post_init__(self) -> None:
         if self.num_levels < 2:
