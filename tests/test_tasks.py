@@ -36,7 +36,7 @@ def _task_choices(parser: argparse.ArgumentParser) -> dict[str, tuple]:
 
 def test_every_task_option_of_the_command_line_lists_the_registry() -> None:
     choices = _task_choices(_build_parser())
-    assert set(choices) == {"train", "info", "eval", "eval-demos", "demos", "quickstart"}
+    assert set(choices) == {"train", "info", "eval", "eval-demos", "demos", "quickstart", "convert"}
     for command, names in choices.items():
         # recording needs a scripted demonstrator (quickstart takes --data for the others)
         assert names == (EXPERT_TASKS if command == "demos" else tuple(TASKS)), command
@@ -70,7 +70,7 @@ def test_the_policy_names_of_the_command_line_are_the_registrys() -> None:
     from mpdiff.policies import POLICY_NAMES
     from mpdiff.policies.registry import POLICIES
 
-    assert tuple(POLICIES) == POLICY_NAMES
+    assert tuple(POLICIES) == (*POLICY_NAMES, "mpd_cm")  # the one-step MPD is made by `mpdiff distill`, not trained
     sub = next(a for a in _build_parser()._actions if isinstance(a, argparse._SubParsersAction))
     for command in ("train", "quickstart"):
         policy = next(a for a in sub.choices[command]._actions if "--policy" in a.option_strings)
