@@ -70,13 +70,17 @@ class DiffusionPolicy(Policy):
         super().__init__(config)
         self.schedule = DDPMSchedule(config.ddpm.num_train_steps)
 
-    def eps(self, x: Tensor, t: Tensor, state: Tensor) -> Tensor:
-        """Predicted noise (B, H, D) for x_t (B, H, D) at integer steps t (B,), encoded observations state."""
-        raise NotImplementedError
+    def eps(self, x: Tensor, t: Tensor, state: Tensor, cond: Cond | None = None) -> Tensor:
+        """Predicted noise (B, H, D) for x_t (B, H, D) at integer steps t (B,), encoded observations state; `cond`
+        the network's condition for (t, state) when precomputed."""
+        return self.net(x, t.to(x.dtype), state, cond=cond)
 
     def _eps_model(self, state: Tensor) -> Callable[[Tensor, Tensor], Tensor]:
-        """eps(x_t, t) for one sampling run with the observations fixed."""
-        return lambda x, t: self.eps(x, t, state)
+        """eps(x_t, t) for one sampling run with the observations fixed: the network's conditions of every
+        sampling step computed first, in one batched pass."""
+        steps = torch.tensor(self.schedule.timesteps(self.config.ddpm.num_steps), device=state.device)
+        conds = conditions_by_level(self.net, steps, steps.to(state.dtype), state)
+        return lambda x, t: self.eps(x, t, state, conds.get(t[0].item()))
 
     def _loss(self, batch: dict[str, Tensor], state: Tensor, generator: torch.Generator | None) -> Tensor:
         target = batch["action"][:, -self.config.horizon:]
@@ -107,14 +111,6 @@ class DPTPolicy(DiffusionPolicy):
         self.net = CausalTransformer(c.net, c.action_dim, self.encoder.out_dim, c.t_obs, c.horizon, c.action_dim,
                                      readout="all", memory_mask=c.predict_past)
 
-    def eps(self, x: Tensor, t: Tensor, state: Tensor, cond: Cond | None = None) -> Tensor:
-        return self.net(x, t.to(x.dtype), state, cond=cond)
-
-    def _eps_model(self, state: Tensor) -> Callable[[Tensor, Tensor], Tensor]:
-        steps = torch.tensor(self.schedule.timesteps(self.config.ddpm.num_steps), device=state.device)
-        conds = conditions_by_level(self.net, steps, steps.to(state.dtype), state)
-        return lambda x, t: self.eps(x, t, state, conds.get(t[0].item()))
-
 
 class DPCPolicy(DiffusionPolicy):
     """DP-C: FiLM-conditioned U-Net on [step embedding, flattened observation history]."""
@@ -124,11 +120,3 @@ class DPCPolicy(DiffusionPolicy):
         c = config
         self.encoder = make_encoder("flat", c.obs_dim, c.t_obs, c.images)
         self.net = ConditionalUnet1D(c.net, c.action_dim, self.encoder.out_dim)
-
-    def eps(self, x: Tensor, t: Tensor, state: Tensor, cond: Cond | None = None) -> Tensor:
-        return self.net(x, t.to(x.dtype), state, cond=cond)
-
-    def _eps_model(self, state: Tensor) -> Callable[[Tensor, Tensor], Tensor]:
-        steps = torch.tensor(self.schedule.timesteps(self.config.ddpm.num_steps), device=state.device)
-        conds = conditions_by_level(self.net, steps, steps.to(state.dtype), state)
-        return lambda x, t: self.eps(x, t, state, conds.get(t[0].item()))

@@ -4,6 +4,7 @@ turn a bad episode into one `InputError` line, and the lazy import of an optiona
 from __future__ import annotations
 
 import importlib
+import json
 import re
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -75,6 +76,17 @@ class Frames:
 
     def __iter__(self) -> Iterator[np.ndarray]:
         yield from self.load()
+
+
+def read_json(path: Path, missing: str = "") -> dict:
+    """The JSON object in `path`; InputError naming it when it is missing (`missing` says why it must be there)
+    or not valid JSON."""
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError as e:
+        raise InputError(f"{path}: missing" + (f" ({missing})" if missing else "")) from e
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: not valid JSON ({e})") from e
 
 
 def last_integer(name: str) -> tuple[int, str]:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mpdiff.data.formats.base import Dataset, Frames, check_widths, first_demos, make_demo, need
+from mpdiff.data.formats.base import Dataset, Frames, check_widths, first_demos, make_demo, need, read_json
 from mpdiff.data.formats.video import decode, probe
 from mpdiff.errors import InputError
 
@@ -35,7 +35,7 @@ def is_lerobot(path: Path) -> bool:
 def read(path: Path, num_demos: int | None = None) -> Dataset:
     """All episodes of the LeRobot dataset at `path` (v3.0 or v2.x), arrays keyed by feature name; camera frames
     are decoded from the mp4 files when iterated. Raises InputError naming the file at fault."""
-    info = _read_json(path / "meta" / "info.json")
+    info = read_json(path / "meta" / "info.json")
     features = info.get("features")
     if not isinstance(features, dict) or "fps" not in info:
         raise InputError(f"{path / 'meta' / 'info.json'}: no features or fps; not a LeRobot info.json")
@@ -155,15 +155,6 @@ def _split(path: Path, name: str, text: str, episodes: list[dict]) -> list[str]:
     except ValueError as e:
         raise InputError(f"{path / 'meta' / 'info.json'}: split {name!r} is {text!r}; expected 'FIRST:END'") from e
     return [f"episode_{ep['index']:06d}" for ep in episodes if lo <= ep["index"] < hi]
-
-
-def _read_json(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError as e:
-        raise InputError(f"{path}: missing") from e
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: not valid JSON ({e})") from e
 
 
 def _schema_names(path: Path) -> list[str]:

@@ -11,12 +11,21 @@ action of step k, so that final row is dropped. `infos` are left out. Minari sto
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
-from mpdiff.data.formats.base import Dataset, Frames, check_widths, first_demos, is_image, last_integer, make_demo, need
+from mpdiff.data.formats.base import (
+    Dataset,
+    Frames,
+    check_widths,
+    first_demos,
+    is_image,
+    last_integer,
+    make_demo,
+    need,
+    read_json,
+)
 from mpdiff.errors import InputError
 
 STEP_KEYS = ("actions", "rewards", "terminations", "truncations")
@@ -41,7 +50,7 @@ def read(path: Path, num_demos: int | None = None) -> Dataset:
     file = data_file(path)
     if file is None:
         raise InputError(f"{path}: no data/main_data.hdf5; not a Minari dataset")
-    metadata = _metadata(file.parent / "metadata.json")
+    metadata = read_json(file.parent / "metadata.json", "every Minari dataset has one")
     if metadata.get("data_format", "hdf5") != "hdf5":
         raise InputError(f"{file.parent / 'metadata.json'}: data_format {metadata['data_format']!r}; mpdiff reads "
                          "Minari's hdf5 format only")
@@ -58,15 +67,6 @@ def read(path: Path, num_demos: int | None = None) -> Dataset:
     notes = ["dt: Minari stores no control period; 0.1 s assumed (--dt to set)",
              "observations: the final observation of each episode (after its last action) is dropped"]
     return Dataset(path, "minari", demos, description, notes=notes)
-
-
-def _metadata(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError as e:
-        raise InputError(f"{path}: missing (every Minari dataset has one)") from e
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: not valid JSON ({e})") from e
 
 
 def _leaves(item: object, name: str) -> dict[str, object]:
