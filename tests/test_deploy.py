@@ -40,9 +40,10 @@ def run(ctrl: Controller, seconds: float, latency_s, replan_every: int = 600) ->
     return np.array(pos), np.array(vel)
 
 
-def test_mpd_joins_are_c1_continuous_even_when_a_plan_is_late() -> None:
+@pytest.mark.parametrize("name", ["mpd", "mpd_cm"])  # mpd_cm: the one-step MPD of mpdiff distill
+def test_mpd_joins_are_c1_continuous_even_when_a_plan_is_late(name: str) -> None:
     latencies = [0.02, 0.02, 0.02, 0.05, 0.02, 0.02, 0.02]  # the 4th plan takes longer than the expected 20 ms
-    ctrl = Controller(agent("mpd"), start_pos=OFFSET, latency_s=0.02, clock=lambda: 0.0)
+    ctrl = Controller(agent(name), start_pos=OFFSET, latency_s=0.02, clock=lambda: 0.0)
     pos, vel = run(ctrl, 4.0, lambda i: latencies[i])
     assert len(ctrl.joins) == 7 and ctrl.misses == 1 and [j.late for j in ctrl.joins].count(True) == 1
     for j in ctrl.joins:  # normalised units
