@@ -1,17 +1,17 @@
 """Inference-time convolutions as matrix products with oneDNN pre-packed weights (issue 21).
 
 At batch 1 the U-Net's convolutions see a length of 3 to 12, and their cost is reading the weight from memory
-(DP-C's paper U-Net: 250 MB per denoising step). For such inputs torch's Conv1d takes ATen's `slow_conv2d` (its
-heuristic sends a batch-1 convolution with a 1 x k kernel there), which read the weight at a third of the
-memory bandwidth on the development VM (4.9 ms against 1.5 ms for 1024 x 1024 x 5 at length 4). Here the weight
-is reordered once into oneDNN's blocked layout (the packing inductor's freezing does), reused by every call
-until the parameter changes, and a convolution becomes one product of its unfolded input with it. Same maths,
-other rounding (about 1e-7 relative). The same packing for the transformers' linear layers measured no faster
-in interleaved A/B runs, so they keep torch's Linear.
+(DP-C's paper U-Net: 244 MB of convolution weights per denoising step). For such inputs torch's Conv1d takes
+ATen's `slow_conv2d` (its heuristic sends a batch-1 convolution with a 1 x k kernel there), which read the weight
+at a third of the memory bandwidth on the development VM (4.9 ms against 1.5 ms for 1024 x 1024 x 5 at length 4).
+Here the weight is reordered once into oneDNN's blocked layout (the packing inductor's freezing does), reused by
+every call until the parameter changes, and a convolution becomes one product of its unfolded input with it. Same
+maths, other rounding (about 1e-7 relative). The same packing for the transformers' linear layers measured no
+faster in interleaved A/B runs, so they keep torch's Linear.
 
 Only for inference: under autograd, on other devices or dtypes, or with `ENABLED` False (the `unpacked()`
 context), every function here falls back to the plain torch operation, so training is untouched and the two
-paths can be compared. benchmarks/latency.py measures the effect (docs/experiments/latency.md).
+paths can be compared: `benchmarks/latency_ab.py packed` (docs/experiments/latency.md).
 """
 
 from __future__ import annotations

@@ -28,7 +28,7 @@ from torch import Tensor
 
 from mpdiff.diffusion.karras import append_dims, sigmas_karras
 from mpdiff.errors import InputError
-from mpdiff.nets.conditions import conditions_by_level
+from mpdiff.nets.conditions import Cond, conditions_by_level
 from mpdiff.policies.mpd import MPDConfig, MPDPolicy
 
 SOLVERS = ("euler", "heun")
@@ -90,17 +90,11 @@ class MPDConsistencyPolicy(MPDPolicy):
         return w**2 / ((sigma - d.sigma_min) ** 2 + w**2)
 
     def consistency(self, x: Tensor, sigma: Tensor, state: Tensor, init_pos: Tensor, init_vel: Tensor,
-                    net: torch.nn.Module | None = None, cond: list | None = None) -> tuple[Tensor, Tensor]:
+                    net: torch.nn.Module | None = None, cond: Cond | None = None) -> tuple[Tensor, Tensor]:
         """f(x, sigma): x (B, t_pred, D) noisy chunk at levels sigma (B,), state (B, t_obs, O') encoded
         observations -> the clean chunk (B, t_pred, D), a ProDMP from (init_pos, init_vel), and its parameters
         (B, P). `net` replaces the student's network (the target network)."""
-        own = self.net
-        if net is not None:
-            self.net = net
-        try:
-            params = self.denoised_params(x, sigma, state, init_pos, init_vel, cond)
-        finally:
-            self.net = own
+        params = self.denoised_params(x, sigma, state, init_pos, init_vel, cond, net)
         s = append_dims(self.boundary_skip(sigma), 2)
         params = s * self.prodmp.fit(x, init_pos, init_vel) + (1 - s) * params
         return self.prodmp.decode(params, init_pos, init_vel), params

@@ -120,12 +120,14 @@ class MPDPolicy(Policy):
         return self.prodmp.decode(params, init_pos, init_vel), params
 
     def denoised_params(self, x: Tensor, sigma: Tensor, state: Tensor, init_pos: Tensor, init_vel: Tensor,
-                        cond: Cond | None = None) -> Tensor:
-        """The ProDMP parameters (B, P) of D(x; sigma), arguments as `denoise`'s."""
+                        cond: Cond | None = None, net: torch.nn.Module | None = None) -> Tensor:
+        """The ProDMP parameters (B, P) of D(x; sigma), arguments as `denoise`'s; `net` in place of `self.net`
+        (a distillation's target network)."""
         if cond is None:  # the precomputed condition already holds the state
             state = self._state(state, init_pos, init_vel)
         c_skip, c_out, c_in, c_noise = self.diffusion.scalings(sigma)
-        params = append_dims(c_out, 2) * self.net(append_dims(c_in, x.dim()) * x, c_noise, state, cond=cond)
+        net = self.net if net is None else net
+        params = append_dims(c_out, 2) * net(append_dims(c_in, x.dim()) * x, c_noise, state, cond=cond)
         if self.config.precond == "edm":  # the skip lives in parameter space, so D stays a ProDMP
             params = params + append_dims(c_skip, 2) * self.prodmp.fit(x, init_pos, init_vel)
         return params
