@@ -14,7 +14,9 @@ observations are the demonstrations', not the consequences of the setpoints.
 from __future__ import annotations
 
 import argparse
+import json
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -100,10 +102,11 @@ def plot(streams: dict, rate: float, path: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
-    for (run, (x, joins)), colour in zip(streams.items(), ("tab:blue", "tab:orange", "tab:green", "tab:red"),
-                                         strict=False):
+    colours = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
+    for (run, (x, joins)), colour in zip(streams.items(), colours, strict=False):
         t = np.arange(len(x)) / rate
-        name = "/".join(run.rstrip("/").split("/")[-2:])
+        policy = json.loads((Path(run) / "config.json").read_text())["policy_name"]
+        name = f"{policy} ({Path(run).name})"
         axes[0].plot(t, x[:, 0], color=colour, lw=1, label=name)
         axes[1].plot(t[1:], np.diff(x[:, 0]) * rate, color=colour, lw=1)
         for j in joins:

@@ -51,8 +51,9 @@ class HoldPlan(Plan):
 
 
 class ProDMPPlan(Plan):
-    """An MPD chunk: ProDMP parameters (P,) (normalised units) started at t0 from the raw (pos, vel), decoded
-    exactly at any time; `offset` and `scale` map the ProDMP's normalised units to raw ones."""
+    """An MPD chunk: ProDMP parameters (P,) (normalised units) started at t0 from the raw (pos, vel), decoded at any
+    time through the ProDMP's `table` (exact at its 0.25 ms grid, within 1e-9 between); `offset` and `scale` map
+    the ProDMP's normalised units to raw ones."""
 
     def __init__(self, prodmp, params: np.ndarray, t0: float, pos: np.ndarray, vel: np.ndarray,  # noqa: ANN001
                  offset: np.ndarray, scale: np.ndarray) -> None:
@@ -69,9 +70,9 @@ class ProDMPPlan(Plan):
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         s = min(max(t - self.t0, 0.0), self.horizon)
-        pos_basis, vel_basis = self.prodmp.basis(np.array([s]))
-        vel = self.z @ vel_basis[0] if t - self.t0 < self.horizon else np.zeros(len(self.z))
-        return self.z @ pos_basis[0] * self.scale + self.offset, vel * self.scale
+        pos_basis, vel_basis = self.prodmp.table().at(s)
+        vel = self.z @ vel_basis if t - self.t0 < self.horizon else np.zeros(len(self.z))
+        return self.z @ pos_basis * self.scale + self.offset, vel * self.scale
 
 
 class LinearPlan(Plan):
@@ -133,11 +134,13 @@ class Controller:
         self.replan_every_s = replan_every_s if replan_every_s is not None else c.t_act * c.dt
         self.lock = threading.Lock()
         self.plan: Plan = HoldPlan(start_pos)
-        self.pending: Plan | None = None
+        self.pending: list[Plan] = []  # plans waiting for their start time, in order
         self.rows: list[dict[str, np.ndarray]] = []  # observations, oldest first, with the commanded action
         self.latency_s = latency_s  # expected inference time: the given one, then the largest measured
         self.ensemble_m = ensemble_m  # the baselines: temporal ensembling with this m (ACT: 0.01); None: off
         self.misses, self.joins = 0, []
+        if hasattr(agent.policy, "prodmp"):  # the setpoints' basis table, built here rather than in the first tick
+            agent.policy.prodmp.table()
         self.generator = torch.Generator(device=agent.device).manual_seed(seed)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -148,8 +151,8 @@ class Controller:
         """The commanded (pos, vel) at time t (default: now), switching to a waiting plan once its time comes."""
         t = self.clock() if t is None else t
         with self.lock:
-            if self.pending is not None and t >= self.pending.t0:
-                self._switch(self.pending)
+            while self.pending and t >= self.pending[0].t0:
+                self._switch(self.pending.pop(0))
             return self.plan.at(t)
 
     def observe(self, obs: dict[str, np.ndarray], t: float | None = None) -> None:
@@ -179,7 +182,7 @@ class Controller:
         start = self.clock() if now is None else now
         t_switch = start + self.latency_s
         with self.lock:
-            pos, vel = (self.pending or self.plan).at(t_switch)
+            pos, vel = self._last().at(t_switch)
         began = time.perf_counter()
         plan = self._plan(history, pos, vel, t_switch)
         if latency_s is None and now is not None:
@@ -189,12 +192,18 @@ class Controller:
         with self.lock:
             plan.late = done > t_switch
             if plan.late:  # take over where it arrives, from the commanded state there
-                current = self.pending if self.pending is not None and done >= self.pending.t0 else self.plan
-                pos, vel = current.at(done)
+                pos, vel = self._last(before=done).at(done)
                 plan = plan.restarted(done, pos, vel) if isinstance(plan, ProDMPPlan) else \
                     LinearPlan(plan.knots[1:], done, plan.dt, pos)
                 plan.late = True
-            self.pending = plan
+            # A plan still waiting (a late one, on a slow machine) takes over first: the expected latency is the
+            # largest measured, so a new plan never starts before it; one that would is dropped, never joined.
+            self.pending = [p for p in self.pending if p.t0 < plan.t0] + [plan]
+
+    def _last(self, before: float = float("inf")) -> Plan:
+        """The plan that the stream follows at the end of the waiting ones (those starting before `before`)."""
+        waiting = [p for p in self.pending if p.t0 <= before]
+        return waiting[-1] if waiting else self.plan
 
     def _plan(self, history: dict[str, np.ndarray], pos: np.ndarray, vel: np.ndarray, t0: float) -> Plan:
         """A chunk of the policy started at t0 from the commanded (pos, vel)."""
@@ -223,7 +232,7 @@ class Controller:
         self.joins.append(Join(plan.t0, float(np.abs(new_pos - old_pos).max()), float(np.abs(new_vel - old_vel).max()),
                                plan.late))
         self.misses += plan.late
-        self.plan, self.pending = plan, None
+        self.plan = plan
 
     # -- the planning thread ----------------------------------------------------------------------------------------
 

@@ -187,6 +187,7 @@ class ProDMP:
             self._theta_scale = self._theta_scale / np.abs(pos).max(axis=0)
         self._cache: OrderedDict[tuple, Tensor] = OrderedDict()
         self._cache_size = int(cache_size)
+        self._tables: dict[tuple, BasisTable] = {}
 
     @property
     def num_params(self) -> int:
@@ -229,6 +230,14 @@ class ProDMP:
         pos = np.concatenate([theta_pos * self._theta_scale, xi1[:, None], self.tau * xi2[:, None]], 1)
         vel = np.concatenate([theta_vel * self._theta_scale, dxi1[:, None], self.tau * dxi2[:, None]], 1) / self.tau
         return pos, vel
+
+    def table(self, step: float = 2.5e-4, span: float = 2.0) -> BasisTable:
+        """`basis` on a grid of about `step` seconds over [0, span tau], for reading at single times quickly (a
+        1 kHz controller); built once per (step, span) and kept."""
+        key = ("table", float(step), float(span))
+        if key not in self._tables:
+            self._tables[key] = BasisTable(self, step, span * self.tau)
+        return self._tables[key]
 
     def _basis_tensor(self, times: Tensor | None, dtype: torch.dtype, device: torch.device) -> Tensor:
         """Cached (..., 2K, N + 3) stack of position and velocity bases for `times`, as `dtype` on `device`."""
@@ -370,3 +379,34 @@ class ProDMP:
 
 
 __all__ = ["ProDMP"]
+
+
+class BasisTable:
+    """`ProDMP.basis` at a single time in a few microseconds instead of milliseconds (its quadrature runs from s = 0
+    every call): the position and velocity basis on a uniform grid over [0, end] s, read between grid points by
+    cubic Hermite interpolation of the position basis with the velocity basis as its slope, so the interpolated
+    position and velocity are continuous in t and exact at the grid points. Between them the position is within
+    about (step / tau)^4 and the velocity within (step / tau)^3 of the exact basis, relative (below 1e-9 and 1e-7
+    at the default 0.25 ms for tau >= 0.4 s); beyond `end` `at` falls back to the exact `ProDMP.basis`."""
+
+    def __init__(self, prodmp: ProDMP, step: float, end: float) -> None:
+        if not 0 < step <= end:
+            raise ValueError(f"need 0 < step <= end, got step {step!r}, end {end!r}")
+        self.prodmp, self.end = prodmp, min(float(end), _MAX_TIME_FACTOR * prodmp.tau)
+        n = int(np.ceil(self.end / step))
+        self.step = self.end / n
+        self.pos, self.vel = prodmp.basis(np.linspace(0.0, self.end, n + 1))  # (n + 1, N + 3) each
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The position and velocity rows (N + 3,) of `ProDMP.basis` at t seconds (0 <= t <= 6 tau)."""
+        if t > self.end:
+            pos, vel = self.prodmp.basis(np.array([t]))
+            return pos[0], vel[0]
+        h = self.step
+        k = min(int(t / h), len(self.pos) - 2)
+        u = t / h - k
+        p0, p1, v0, v1 = self.pos[k], self.pos[k + 1], self.vel[k] * h, self.vel[k + 1] * h
+        u2, u3 = u * u, u * u * u
+        pos = (2 * u3 - 3 * u2 + 1) * p0 + (u3 - 2 * u2 + u) * v0 + (3 * u2 - 2 * u3) * p1 + (u3 - u2) * v1
+        vel = ((6 * u2 - 6 * u) * (p0 - p1) + (3 * u2 - 4 * u + 1) * v0 + (3 * u2 - 2 * u) * v1) / h
+        return pos, vel

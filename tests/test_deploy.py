@@ -55,6 +55,18 @@ def test_mpd_joins_are_c1_continuous_even_when_a_plan_is_late(name: str) -> None
     assert np.abs(vel).max() > 0.1  # and it moves
 
 
+def test_a_plan_slower_than_the_replanning_period_still_takes_over_before_the_next() -> None:
+    """The first plan (no latency known yet) takes 0.8 s, longer than the 0.6 s between plans, so it is still
+    waiting when the next is planned from its state: both must take over in turn, the first counted late (it was
+    once dropped, and the stream jumped to the second)."""
+    ctrl = Controller(agent("mpd"), start_pos=OFFSET, clock=lambda: 0.0)
+    pos, vel = run(ctrl, 4.0, lambda i: 0.8 if i == 0 else 0.3)
+    assert [round(j.t, 6) for j in ctrl.joins] == [0.8, 1.4, 2.0, 2.6, 3.2, 3.8]  # planned at 0, 0.6, .. + 0.8
+    assert ctrl.misses == 1 and ctrl.joins[0].late
+    assert all(j.pos_jump / SCALE.min() < 1e-6 and j.vel_jump / SCALE.min() < 1e-4 for j in ctrl.joins)
+    assert np.abs(np.diff(pos, axis=0)).max() / SCALE.min() < 0.05  # no jump anywhere in the 1 kHz stream
+
+
 @pytest.mark.parametrize("name", ["beso", "dp_t", "dp_c"])
 def test_baseline_joins_are_measured(name: str) -> None:
     ctrl = Controller(agent(name), start_pos=OFFSET, latency_s=0.02, clock=lambda: 0.0)

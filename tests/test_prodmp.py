@@ -460,3 +460,18 @@ BAD_CONSTRUCTOR = {
 def test_constructor_rejects_bad_arguments(bad: dict, name: str) -> None:
     with pytest.raises(ValueError, match=name):
         ProDMP(**{**PAPER, **bad})
+
+
+@pytest.mark.parametrize("num_basis, dt", [(3, 0.1), (12, 1 / 30)])  # BTM's and OA's primitives
+def test_basis_table_reads_the_exact_basis_at_any_time(num_basis: int, dt: float) -> None:
+    prodmp = ProDMP(num_dof=2, num_basis=num_basis, dt=dt, traj_steps=12, auto_scale_basis=True)
+    table = prodmp.table()
+    assert prodmp.table() is table  # built once
+    times = np.random.default_rng(0).uniform(0.0, 3.0 * prodmp.tau, 64)  # beyond the table's 2 tau too
+    exact_pos, exact_vel = prodmp.basis(times)
+    read = [table.at(t) for t in times]
+    pos, vel = np.array([r[0] for r in read]), np.array([r[1] for r in read])
+    assert np.abs(pos - exact_pos).max() <= 1e-9 * np.abs(exact_pos).max()
+    assert np.abs(vel - exact_vel).max() <= 1e-6 * np.abs(exact_vel).max()
+    k = 1234  # a grid point: the stored rows themselves
+    np.testing.assert_array_equal(table.at(k * table.step)[0], table.pos[k])
