@@ -351,13 +351,14 @@ class Trainer:
             demos = formats.training_demos(cfg.data, cfg.data_format or "npz", spec, cfg.num_demos, cfg.data_filter)
         self.train_demos, self.val_demos = split_demos(demos, spec.val_fraction, tc.seed)
         self.norm = fit_normalizer(self.train_demos, spec)
-        size = tuple(pc["images"]["resize"])
-        self.windows = make_windows(self.train_demos, spec, self.norm, pc["t_obs"], pc["t_pred"], size).to(device)
-        self.val_windows = (make_windows(self.val_demos, spec, self.norm, pc["t_obs"], pc["t_pred"], size).to(device)
+        config_cls, _ = POLICIES[cfg.policy_name]
+        pcfg = from_dict(config_cls, pc)  # the defaults fill fields that older runs' configs lack (images)
+        size = tuple(pcfg.images.resize)
+        self.windows = make_windows(self.train_demos, spec, self.norm, pcfg.t_obs, pcfg.t_pred, size).to(device)
+        self.val_windows = (make_windows(self.val_demos, spec, self.norm, pcfg.t_obs, pcfg.t_pred, size).to(device)
                             if self.val_demos else None)
         # -- policy, EMA, optimiser, schedule
-        config_cls, _ = POLICIES[cfg.policy_name]
-        self.policy = build_policy(cfg.policy_name, from_dict(config_cls, cfg.policy)).to(device)
+        self.policy = build_policy(cfg.policy_name, pcfg).to(device)
         self.ema = make_ema(self.policy)
         o = self.policy.config.optim
         # fused: one kernel over all parameters instead of a loop of small ones (about 10 % of a CPU step for DP-C)

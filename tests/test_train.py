@@ -113,6 +113,20 @@ def test_sigkill_then_resume_reproduces_the_uninterrupted_losses(tmp_path: Path)
     assert [r["loss"] for r in records(straight, "val")] == [r["loss"] for r in records(killed, "val")]
 
 
+@needs_oa
+def test_a_run_from_before_the_camera_settings_resumes(tmp_path: Path) -> None:
+    """Runs trained before the policies had an `images` section (issue 20) keep resuming: their config.json
+    lacks it, and the defaults fill it in."""
+    out = tmp_path / "old"
+    assert main([*TRAIN[3:], "--policy", "mpd", "--steps", "30", "--checkpoint-every", "10", "--out", str(out)]) == 0
+    config = json.loads((out / "config.json").read_text())
+    del config["policy"]["images"]
+    config["train"]["steps"] = 40
+    (out / "config.json").write_text(json.dumps(config))
+    assert main(["train", "--resume", str(out), "--no-progress"]) == 0
+    assert records(out, "train")[-1]["step"] == 40
+
+
 @pytest.mark.long
 @needs_oa
 def test_two_process_data_parallel_training(tmp_path: Path) -> None:
