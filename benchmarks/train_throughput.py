@@ -7,7 +7,8 @@ For each policy and preset, on the authors' obstacle-avoidance data (../shared/d
   full: `mpdiff.train.train` itself (batch gathering, forward, backward, AdamW, LR schedule, EMA, logging), its
         steps/s read from the metrics.jsonl records (median over logging windows after the first), without
         validation or checkpoints inside the timed windows.
-Prints samples/s of both and their ratio (the target: full within 10 % of bare), with the machine named.
+Prints samples/s of both (median, with the min and max over the timed steps or logging windows) and their ratio
+(the target: full within 10 % of bare), with the machine named.
 """
 
 import argparse
@@ -25,8 +26,8 @@ from mpdiff.train import resolve_config, train
 OA = Path(__file__).resolve().parents[2] / "shared" / "data" / "obstacle_avoidance"
 
 
-def bare_step_time(cfg, demos, device, steps: int) -> float:
-    """Median seconds of compute_loss + backward on one fixed batch."""
+def bare_step_times(cfg, demos, device, steps: int) -> list[float]:
+    """Seconds of each timed compute_loss + backward on one fixed batch (after 3 untimed)."""
     from mpdiff.config import from_dict
     from mpdiff.data.windows import fit_normalizer, make_windows
     from mpdiff.policies.registry import POLICIES, build_policy
@@ -46,7 +47,7 @@ def bare_step_time(cfg, demos, device, steps: int) -> float:
             torch.cuda.synchronize()
         if i >= 3:
             times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    return times
 
 
 def main() -> None:
@@ -66,17 +67,23 @@ def main() -> None:
             cfg, demos = resolve_config(str(OA), name, preset, task="oa", steps=args.steps + log_every,
                                         overrides={"train.val_every": 0, "train.checkpoint_every": 0,
                                                    "train.log_every": log_every, "data.val_fraction": 0.0})
-            bare = bare_step_time(cfg, demos, device, args.steps)
+            bare_times = bare_step_times(cfg, demos, device, args.steps)
+            bare = statistics.median(bare_times)
             with tempfile.TemporaryDirectory() as tmp:
                 out = train(cfg, Path(tmp) / "run", demos=demos, device=device, progress=False)
             rates = [r["steps_per_s"] for r in out["records"] if r.get("kind") == "train"][1:]
             full = 1.0 / statistics.median(rates)
             batch = cfg.policy["optim"]["batch_size"]
+            bare_rates = sorted(batch / t for t in bare_times)  # samples/s of each step
+            full_rates = sorted(batch * r for r in rates)  # samples/s of each logging window
             row = {"policy": name, "preset": preset, "batch": batch, "bare_samples_per_s": batch / bare,
-                   "full_samples_per_s": batch / full, "full_over_bare_time": full / bare}
+                   "full_samples_per_s": batch / full, "full_over_bare_time": full / bare,
+                   "bare_min_median_max": [bare_rates[0], batch / bare, bare_rates[-1]],
+                   "full_min_median_max": [full_rates[0], batch / full, full_rates[-1]]}
             rows.append(row)
-            print(f"{name:<5} {preset:<6} batch {batch:>4}: bare {batch / bare:9.1f} samples/s, full "
-                  f"{batch / full:9.1f} samples/s, full/bare time {full / bare:.3f}", flush=True)
+            print(f"{name:<5} {preset:<6} batch {batch:>4}: bare {batch / bare:9.1f} samples/s (min "
+                  f"{bare_rates[0]:.1f}, max {bare_rates[-1]:.1f}), full {batch / full:9.1f} samples/s (min "
+                  f"{full_rates[0]:.1f}, max {full_rates[-1]:.1f}), full/bare time {full / bare:.3f}", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": machine_info(device), "rows": rows}, indent=1))
 
