@@ -3,8 +3,9 @@
 #
 # cpu: a model for 2-core machines. The transformer has 4 layers of width 128 (MPD about 1.2 M parameters
 #      against 7.4 M, see README) and the U-Net levels of 64/128/256 channels; with batch 64 a
-#      task x policy x seed run fits in well under an hour on 2 cores. Dropout 0.1: with 4x fewer weights the
-#      paper's 0.3 mostly slows learning.
+#      task x policy x seed run fits in well under an hour on 2 cores. Dropout 0.1 for MPD: with 4x fewer weights
+#      the paper's 0.3 mostly slows learning. None for BESO: on BTM it succeeded 261/300 without dropout against
+#      221/300 with 0.1 (three seeds each); on OA the transformer MPD 58/100 against 32/100 (one seed).
 #      MPD's ProDMP basis columns are scaled to peak 1 (auto_scale_basis): the raw weight columns peak near 0.01,
 #      so the head must otherwise output weights in the hundreds. On the bimodal test task the tiny model's
 #      median sample error after 400 steps fell from 0.18 to 0.09 with it (see issue #2 note).
@@ -41,7 +42,7 @@ beso:
   paper: {}
   cpu:
     images: {resize: [96, 96], crop: [84, 84], width: 16}
-    net: {n_layers: 4, d_model: 128, dropout_attn: 0.1, causal: false}
+    net: {n_layers: 4, d_model: 128, dropout_attn: 0.0, causal: false}
     loss_weighting: edm
     diffusion: {loc: -0.6931471805599453, sigma_max: 1.0}
     optim: {batch_size: 64, lr: 0.0005, warmup_steps: 500}
