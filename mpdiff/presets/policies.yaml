@@ -5,7 +5,7 @@
 #      against 7.4 M, see README) and the U-Net levels of 64/128/256 channels; with batch 64 a
 #      task x policy x seed run fits in well under an hour on 2 cores. Dropout 0.1 for MPD: with 4x fewer weights
 #      the paper's 0.3 mostly slows learning. None for BESO: on BTM it succeeded 261/300 without dropout against
-#      221/300 with 0.1 (three seeds each); on OA the transformer MPD 58/100 against 32/100 (one seed).
+#      221/300 with 0.1 (three seeds each); DP-T keeps 0.1 (270/300 without it against 277/300 on BTM).
 #      MPD's ProDMP basis columns are scaled to peak 1 (auto_scale_basis): the raw weight columns peak near 0.01,
 #      so the head must otherwise output weights in the hundreds. On the bimodal test task the tiny model's
 #      median sample error after 400 steps fell from 0.18 to 0.09 with it (see issue #2 note).
