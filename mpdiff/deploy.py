@@ -58,6 +58,7 @@ class ProDMPPlan(Plan):
     def __init__(self, prodmp, params: np.ndarray, t0: float, pos: np.ndarray, vel: np.ndarray,  # noqa: ANN001
                  offset: np.ndarray, scale: np.ndarray) -> None:
         self.prodmp, self.params, self.t0 = prodmp, np.asarray(params, np.float64), t0
+        self.table = prodmp.table()
         self.offset, self.scale = np.asarray(offset, np.float64), np.asarray(scale, np.float64)
         self.horizon = 6 * prodmp.tau  # where the basis is defined; held beyond
         # z per DoF: [w_1 .. w_N, g, y0, v0] (ProDMP.basis's layout)
@@ -70,7 +71,7 @@ class ProDMPPlan(Plan):
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         s = min(max(t - self.t0, 0.0), self.horizon)
-        pos_basis, vel_basis = self.prodmp.table().at(s)
+        pos_basis, vel_basis = self.table.at(s)
         vel = self.z @ vel_basis if t - self.t0 < self.horizon else np.zeros(len(self.z))
         return self.z @ pos_basis * self.scale + self.offset, vel * self.scale
 

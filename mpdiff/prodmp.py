@@ -378,9 +378,6 @@ class ProDMP:
         )
 
 
-__all__ = ["ProDMP"]
-
-
 class BasisTable:
     """`ProDMP.basis` at a single time in a few microseconds instead of milliseconds (its quadrature runs from s = 0
     every call): the position and velocity basis on a uniform grid over [0, end] s, read between grid points by
@@ -410,3 +407,6 @@ class BasisTable:
         pos = (2 * u3 - 3 * u2 + 1) * p0 + (u3 - 2 * u2 + u) * v0 + (3 * u2 - 2 * u3) * p1 + (u3 - u2) * v1
         vel = ((6 * u2 - 6 * u) * (p0 - p1) + (3 * u2 - 4 * u + 1) * v0 + (3 * u2 - 2 * u) * v1) / h
         return pos, vel
+
+
+__all__ = ["BasisTable", "ProDMP"]
