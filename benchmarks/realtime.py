@@ -10,7 +10,9 @@ demonstrations replayed one after another). A tick is a deadline miss when its s
 tick's due time (later than one period); the ticks that passed meanwhile are skipped and missed. After --warmup
 seconds (not counted) it prints per run: ticks, tick misses, the tick lateness (median, p99, max), the setpoint
 call's own duration, plans, plans that arrived after their switch time (the Controller's `misses`), and the plan
-time. `--baseline` first runs the loop without a planner: what the machine alone causes.
+time. `--baseline` first runs the loop without a planner: what the machine alone causes. With `--serve ADDRESS`
+the loop is a client of `mpdiff serve` (started separately on the run) in its own process; the setpoint column is
+then the request's round trip.
 
 Both threads share one Python interpreter: while the planner runs Python code it holds the GIL, and the control
 thread gets it back only at the interpreter's switch interval (`sys.getswitchinterval()`, 5 ms by default) or
@@ -99,6 +101,48 @@ def run_loop(run: str, data: str, seconds: float, rate: float, demos: int, plann
             "plan_ms": [float(np.median(plan_ms)), float(np.max(plan_ms))] if plan_ms else [float("nan")] * 2}
 
 
+def run_served(run: str, address: str, data: str, seconds: float, rate: float, demos: int,
+               warmup: float = 1.0) -> dict:
+    """The same loop as a client of `mpdiff serve` in another process: each tick is one `setpoint` request."""
+    from mpdiff.deploy import Client
+
+    agent = mpdiff.load(run, checkpoint="last")  # for its observation keys and rate only
+    key, per_step = agent.spec.action_key, round(agent.policy.config.dt * rate)
+    demo0 = next(iter(load_demos(data, agent.spec.stored_keys, agent.spec.image_keys, 1)))
+    client = Client(address)
+    client.start(demo0.arrays[key][0])
+    obs = observations(agent, data, demos)
+    period, ticks, first = 1.0 / rate, int((warmup + seconds) * rate), int(warmup * rate)
+    lateness, call, missed, k = [], [], 0, 0
+    t0 = time.monotonic() + 0.05
+    joins_before = None
+    while k < ticks:
+        due = t0 + k * period
+        time.sleep(max(0.0, due - time.monotonic()))
+        if k % per_step == 0:
+            client.observe(next(obs))
+        if k >= first and joins_before is None:
+            joins_before = client.stats()
+        began = time.monotonic()
+        client.setpoint()
+        done = time.monotonic()
+        behind = int((done - t0) / period) - k
+        if k >= first:
+            lateness.append(done - due)
+            call.append(done - began)
+            missed += max(behind, 0)
+        k += max(behind, 1)
+    stats = client.stats()
+    client.close()
+    lateness, call = np.array(lateness), np.array(call)
+    return {"run": run, "served": address, "ticks": ticks - first, "tick_misses": int(missed),
+            "lateness_ms": [float(np.median(lateness) * 1e3), float(np.quantile(lateness, 0.99) * 1e3),
+                            float(lateness.max() * 1e3)],
+            "setpoint_us": [float(np.median(call) * 1e6), float(call.max() * 1e6)],
+            "plans": stats["joins"] - joins_before["joins"], "late_plans": stats["misses"] - joins_before["misses"],
+            "plan_ms": [float("nan"), float("nan")]}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+", help="run directories (checkpoint `last`)")
@@ -114,6 +158,9 @@ def main() -> None:
     parser.add_argument("--baseline", action="store_true",
                         help="first run the loop without a planner (the first run's controller holding its start): "
                              "the misses that the machine alone causes")
+    parser.add_argument("--serve", default=None, metavar="ADDRESS",
+                        help="be a client of `mpdiff serve` at ADDRESS (tcp://127.0.0.1:5555) instead: each tick a "
+                             "setpoint request; the server plans in its own process (the runs name its agent)")
     parser.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -124,7 +171,10 @@ def main() -> None:
     results = []
     loops = [(run, True) for run in args.runs]
     for run, planner in ([(args.runs[0], False)] if args.baseline else []) + loops:
-        r = run_loop(run, args.data, args.seconds, args.rate, args.demos, planner, args.warmup)
+        if args.serve and planner:
+            r = run_served(run, args.serve, args.data, args.seconds, args.rate, args.demos, args.warmup)
+        else:
+            r = run_loop(run, args.data, args.seconds, args.rate, args.demos, planner, args.warmup)
         r["planner"] = planner
         results.append(r)
         run = run if planner else "no planner (baseline)"
