@@ -44,6 +44,42 @@ def observations(agent, data: str, demos: int):  # noqa: ANN001, ANN201
                 yield {name: demo.arrays[name][k] for name in agent.spec.stored_keys if name != key}
 
 
+def tick_loop(rate: float, seconds: float, warmup: float, per_step: int, on_step, setpoint, on_counted=None) -> dict:  # noqa: ANN001
+    """The 1 kHz loop: every tick sleeps to its due time and calls setpoint(now); every per_step-th tick first
+    on_step(k, now); on_counted() once when the counted part begins, after `warmup` s. Returns t0 and the timing
+    of the counted ticks."""
+    period, ticks, first = 1.0 / rate, int((warmup + seconds) * rate), int(warmup * rate)
+    lateness, call, stalls, missed, k = [], [], [], 0, 0
+    t0 = time.monotonic() + 0.05
+    while k < ticks:
+        due = t0 + k * period
+        time.sleep(max(0.0, due - time.monotonic()))  # no spinning: a spinning thread holds the GIL
+        if k >= first and on_counted is not None:
+            on_counted()
+            on_counted = None
+        began = time.monotonic()
+        if k % per_step == 0:
+            on_step(k, began)
+        setpoint(began)
+        done = time.monotonic()
+        behind = int((done - t0) / period) - k
+        if k >= first:
+            lateness.append(done - due)
+            call.append(done - began)
+            missed += max(behind, 0)
+            if behind > 0:
+                stalls.append((round(due - t0, 3), round(1e3 * (done - due), 1)))
+        # A tick whose setpoint came after the next tick's due time missed its deadline; the ticks whose due
+        # times passed meanwhile are skipped (a robot's loop holds the last setpoint) and count as missed, the
+        # latest of them is served at once.
+        k += max(behind, 1)
+    lateness, call = np.array(lateness), np.array(call)
+    return {"t0": t0, "ticks": ticks - first, "tick_misses": int(missed),
+            "lateness_ms": [float(np.median(lateness) * 1e3), float(np.quantile(lateness, 0.99) * 1e3),
+                            float(lateness.max() * 1e3)],
+            "setpoint_us": [float(np.median(call) * 1e6), float(call.max() * 1e6)], "stalls": stalls}
+
+
 def run_loop(run: str, data: str, seconds: float, rate: float, demos: int, planner: bool = True,
              warmup: float = 1.0) -> dict:
     agent = mpdiff.load(run, checkpoint="last")
@@ -62,42 +98,17 @@ def run_loop(run: str, data: str, seconds: float, rate: float, demos: int, plann
     ctrl._plan = timed
     obs = observations(agent, data, demos)
     per_step = round(c.dt * rate)
-    period = 1.0 / rate
-    ticks, first = int((warmup + seconds) * rate), int(warmup * rate)  # the first `warmup` s are not counted
-    lateness, call = [], []
-    missed, k, stalls = 0, 0, []
-    t0 = time.monotonic() + 0.05
-    while k < ticks:
-        due = t0 + k * period
-        time.sleep(max(0.0, due - time.monotonic()))  # no spinning: a spinning thread holds the GIL
-        began = time.monotonic()
-        if k % per_step == 0:
-            ctrl.observe(next(obs), began)
-            if planner and k == per_step * (agent.t_obs + 1):  # enough history: the planner can start
-                ctrl.start()
-        ctrl.setpoint(began)
-        done = time.monotonic()
-        behind = int((done - t0) / period) - k
-        if k >= first:
-            lateness.append(done - due)
-            call.append(done - began)
-            missed += max(behind, 0)
-            if behind > 0:
-                stalls.append((round(due - t0, 3), round(1e3 * (done - due), 1)))
-        # A tick whose setpoint came after the next tick's due time missed its deadline; the ticks whose due
-        # times passed meanwhile are skipped (a robot's loop holds the last setpoint) and count as missed, the
-        # latest of them is served at once.
-        k += max(behind, 1)
-    lateness, call = np.array(lateness), np.array(call)
+
+    def on_step(k: int, now: float) -> None:
+        ctrl.observe(next(obs), now)
+        if planner and k == per_step * (agent.t_obs + 1):  # enough history: the planner can start
+            ctrl.start()
+
+    timing = tick_loop(rate, seconds, warmup, per_step, on_step, ctrl.setpoint)
     if planner:
         ctrl.stop()
-    plans = sum(j.t >= t0 + warmup for j in ctrl.joins)
-    late = sum(j.late for j in ctrl.joins if j.t >= t0 + warmup)
-    return {"run": run, "ticks": ticks - first, "tick_misses": int(missed),
-            "lateness_ms": [float(np.median(lateness) * 1e3), float(np.quantile(lateness, 0.99) * 1e3),
-                            float(lateness.max() * 1e3)],
-            "setpoint_us": [float(np.median(call) * 1e6), float(call.max() * 1e6)],
-            "stalls": stalls, "plans": plans, "late_plans": late,
+    counted = [j for j in ctrl.joins if j.t >= timing["t0"] + warmup]
+    return {"run": run, **timing, "plans": len(counted), "late_plans": sum(j.late for j in counted),
             "plan_ms": [float(np.median(plan_ms)), float(np.max(plan_ms))] if plan_ms else [float("nan")] * 2}
 
 
@@ -112,35 +123,13 @@ def run_served(run: str, address: str, data: str, seconds: float, rate: float, d
     client = Client(address)
     client.start(demo0.arrays[key][0])
     obs = observations(agent, data, demos)
-    period, ticks, first = 1.0 / rate, int((warmup + seconds) * rate), int(warmup * rate)
-    lateness, call, missed, k = [], [], 0, 0
-    t0 = time.monotonic() + 0.05
-    joins_before = None
-    while k < ticks:
-        due = t0 + k * period
-        time.sleep(max(0.0, due - time.monotonic()))
-        if k % per_step == 0:
-            client.observe(next(obs))
-        if k >= first and joins_before is None:
-            joins_before = client.stats()
-        began = time.monotonic()
-        client.setpoint()
-        done = time.monotonic()
-        behind = int((done - t0) / period) - k
-        if k >= first:
-            lateness.append(done - due)
-            call.append(done - began)
-            missed += max(behind, 0)
-        k += max(behind, 1)
+    before: list[dict] = []
+    timing = tick_loop(rate, seconds, warmup, per_step, lambda k, now: client.observe(next(obs)),
+                       lambda now: client.setpoint(), on_counted=lambda: before.append(client.stats()))
     stats = client.stats()
     client.close()
-    lateness, call = np.array(lateness), np.array(call)
-    return {"run": run, "served": address, "ticks": ticks - first, "tick_misses": int(missed),
-            "lateness_ms": [float(np.median(lateness) * 1e3), float(np.quantile(lateness, 0.99) * 1e3),
-                            float(lateness.max() * 1e3)],
-            "setpoint_us": [float(np.median(call) * 1e6), float(call.max() * 1e6)],
-            "plans": stats["joins"] - joins_before["joins"], "late_plans": stats["misses"] - joins_before["misses"],
-            "plan_ms": [float("nan"), float("nan")]}
+    return {"run": run, "served": address, **timing, "plans": stats["joins"] - before[0]["joins"],
+            "late_plans": stats["misses"] - before[0]["misses"], "plan_ms": [float("nan"), float("nan")]}
 
 
 def main() -> None:
