@@ -11,8 +11,10 @@ tick's due time (later than one period); the ticks that passed meanwhile are ski
 seconds (not counted) it prints per run: ticks, tick misses, the tick lateness (median, p99, max), the setpoint
 call's own duration, plans, plans that arrived after their switch time (the Controller's `misses`), and the plan
 time. `--baseline` first runs the loop without a planner: what the machine alone causes. With `--serve ADDRESS`
-the loop is a client of `mpdiff serve` (started separately on the run) in its own process; the setpoint column is
-then the request's round trip.
+the loop is a client of `mpdiff serve` (started separately on the run) in its own process: by default
+`mpdiff.deploy.Client`, one setpoint request per tick (the setpoint column is then the request's round trip);
+with `--plans` `mpdiff.deploy.PlanClient`, which fetches the plans every --poll seconds without waiting and
+decodes the setpoints in the loop.
 
 Both threads share one Python interpreter: while the planner runs Python code it holds the GIL, and the control
 thread gets it back only at the interpreter's switch interval (`sys.getswitchinterval()`, 5 ms by default) or
@@ -113,23 +115,26 @@ def run_loop(run: str, data: str, seconds: float, rate: float, demos: int, plann
 
 
 def run_served(run: str, address: str, data: str, seconds: float, rate: float, demos: int,
-               warmup: float = 1.0) -> dict:
-    """The same loop as a client of `mpdiff serve` in another process: each tick is one `setpoint` request."""
-    from mpdiff.deploy import Client
+               warmup: float = 1.0, plans: bool = False, poll_s: float = 0.005) -> dict:
+    """The same loop as a client of `mpdiff serve` in another process: each tick is one `setpoint` request, or
+    with `plans` a setpoint decoded here from the plans fetched every poll_s."""
+    from mpdiff.deploy import Client, PlanClient
 
     agent = mpdiff.load(run, checkpoint="last")  # for its observation keys and rate only
     key, per_step = agent.spec.action_key, round(agent.policy.config.dt * rate)
     demo0 = next(iter(load_demos(data, agent.spec.stored_keys, agent.spec.image_keys, 1)))
-    client = Client(address)
+    client = PlanClient(address, poll_s=poll_s) if plans else Client(address)
     client.start(demo0.arrays[key][0])
     obs = observations(agent, data, demos)
     before: list[dict] = []
     timing = tick_loop(rate, seconds, warmup, per_step, lambda k, now: client.observe(next(obs)),
                        lambda now: client.setpoint(), on_counted=lambda: before.append(client.stats()))
     stats = client.stats()
+    extra = {"poll_ms": client.latency_report(), "client_joins": len(client.stream.joins)} if plans else {}
     client.close()
-    return {"run": run, "served": address, **timing, "plans": stats["joins"] - before[0]["joins"],
-            "late_plans": stats["misses"] - before[0]["misses"], "plan_ms": [float("nan"), float("nan")]}
+    return {"run": run, "served": address, "plans_client": plans, **extra, **timing,
+            "plans": stats["joins"] - before[0]["joins"], "late_plans": stats["misses"] - before[0]["misses"],
+            "plan_ms": [float("nan"), float("nan")]}
 
 
 def main() -> None:
@@ -150,6 +155,11 @@ def main() -> None:
     parser.add_argument("--serve", default=None, metavar="ADDRESS",
                         help="be a client of `mpdiff serve` at ADDRESS (tcp://127.0.0.1:5555) instead: each tick a "
                              "setpoint request; the server plans in its own process (the runs name its agent)")
+    parser.add_argument("--plans", action="store_true",
+                        help="with --serve: fetch plans (PlanClient) and decode the setpoints here, not a request per "
+                             "tick")
+    parser.add_argument("--poll", type=float, default=0.005, metavar="S",
+                        help="with --plans: how often to ask the server for new plans, in s")
     parser.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -161,7 +171,8 @@ def main() -> None:
     loops = [(run, True) for run in args.runs]
     for run, planner in ([(args.runs[0], False)] if args.baseline else []) + loops:
         if args.serve and planner:
-            r = run_served(run, args.serve, args.data, args.seconds, args.rate, args.demos, args.warmup)
+            r = run_served(run, args.serve, args.data, args.seconds, args.rate, args.demos, args.warmup, args.plans,
+                           args.poll)
         else:
             r = run_loop(run, args.data, args.seconds, args.rate, args.demos, planner, args.warmup)
         r["planner"] = planner

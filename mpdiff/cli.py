@@ -409,11 +409,14 @@ def _add_distill(sub: argparse._SubParsersAction) -> None:
 
 def _add_serve(sub: argparse._SubParsersAction) -> None:
     sv = sub.add_parser(
-        "serve", formatter_class=_Formatter, help="serve a trained agent: observations in, setpoints out (ZeroMQ)",
+        "serve", formatter_class=_Formatter,
+        help="serve a trained agent: observations in, setpoints or plans out (ZeroMQ)",
         description="Serve RUN_DIR's agent on a ZeroMQ socket (msgpack messages; the protocol is in"
                     " mpdiff/serve.py): each client gets a controller that plans in the background and streams"
-                    " setpoints that join without a jump (MPD). Malformed requests get an error reply and a log"
-                    " line; the server keeps serving. Python clients: mpdiff.deploy.Client. Needs the serve extra.",
+                    " setpoints that join without a jump (MPD). A client asks for each setpoint"
+                    " (mpdiff.deploy.Client) or, for a 1 kHz loop, for the plans, which it decodes itself"
+                    " (mpdiff.deploy.PlanClient). Malformed requests get an error reply and a log line; the server"
+                    " keeps serving. Needs the serve extra.",
         epilog="examples:\n  mpdiff serve runs/btm-mpd --port 5555\n"
                "  python -c \"from mpdiff.deploy import Client; c = Client('tcp://127.0.0.1:5555'); print(c.stats())\"")
     sv.add_argument("run", metavar="RUN_DIR", help="training run directory")
@@ -422,6 +425,9 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
                     help="interface to listen on (loopback; 0.0.0.0 opens it to the network)")
     sv.add_argument("--checkpoint", default="best", choices=("best", "last"), help="best or last")
     sv.add_argument("--rate-hz", type=float, default=1000.0, metavar="HZ", help="the controller's setpoint rate")
+    sv.add_argument("--ensemble-m", type=float, default=None, metavar="M",
+                    help="the baselines: average overlapping chunks with ACT's temporal ensembling, weights exp(-M i)"
+                         " (ACT: 0.01); default: linear interpolation through each chunk")
     sv.add_argument("--device", default="cpu", metavar="DEV", help="cpu or cuda")
     _add_threads(sv)
 
@@ -757,7 +763,7 @@ def _cmd_serve(args: argparse.Namespace, extra: list[str]) -> int:
         raise InputError(f"unrecognized arguments: {' '.join(extra)}")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     agent = load(args.run, checkpoint=args.checkpoint, device=resolve_device(args.device))
-    server = Server(agent, f"tcp://{args.host}:{args.port}", rate_hz=args.rate_hz)
+    server = Server(agent, f"tcp://{args.host}:{args.port}", rate_hz=args.rate_hz, ensemble_m=args.ensemble_m)
     print(f"serving {args.run} ({agent.policy.config.__class__.__name__}) on {server.address}; Ctrl-C stops",
           flush=True)
     for sig in (signal.SIGINT, signal.SIGTERM):  # stop between requests, not inside one

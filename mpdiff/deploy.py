@@ -35,6 +35,7 @@ class Plan:
 
     t0: float
     late: bool = False  # arrived after its switch time (a deadline miss)
+    seq: int = 0  # its number among a Controller's plans (1, 2, ...), for serving
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
@@ -58,6 +59,7 @@ class ProDMPPlan(Plan):
     def __init__(self, prodmp, params: np.ndarray, t0: float, pos: np.ndarray, vel: np.ndarray,  # noqa: ANN001
                  offset: np.ndarray, scale: np.ndarray) -> None:
         self.prodmp, self.params, self.t0 = prodmp, np.asarray(params, np.float64), t0
+        self.pos, self.vel = np.asarray(pos, np.float64), np.asarray(vel, np.float64)  # the raw start state
         self.table = prodmp.table()
         self.offset, self.scale = np.asarray(offset, np.float64), np.asarray(scale, np.float64)
         self.horizon = 6 * prodmp.tau  # where the basis is defined; held beyond
@@ -120,6 +122,48 @@ class Join:
     late: bool  # the plan arrived after its switch time (a deadline miss)
 
 
+class Stream:
+    """The setpoints of a sequence of plans: the current plan, the plans waiting for their start times (in order),
+    and the joins between them. `Controller` keeps one under its lock; `mpdiff.deploy.PlanClient` keeps a copy fed
+    with the server's plans, so both decode the same stream."""
+
+    def __init__(self, start_pos: np.ndarray, ensemble_m: float | None = None) -> None:
+        self.plan: Plan = HoldPlan(start_pos)
+        self.pending: list[Plan] = []
+        self.ensemble_m = ensemble_m  # the baselines: temporal ensembling with this m (ACT: 0.01); None: off
+        self.misses, self.joins = 0, []
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The commanded (pos, vel) at t, switching to each waiting plan whose start time has come."""
+        while self.pending and t >= self.pending[0].t0:
+            self._switch(self.pending.pop(0))
+        return self.plan.at(t)
+
+    def add(self, plan: Plan) -> None:
+        """Queue a plan. One still waiting (a late one, on a slow machine) takes over first: the Controller's
+        expected latency is the largest measured, so a new plan never starts before it; one that would is dropped,
+        never joined."""
+        self.pending = [p for p in self.pending if p.t0 < plan.t0] + [plan]
+
+    def last(self, before: float = float("inf")) -> Plan:
+        """The plan that the stream follows at the end of the waiting ones (those starting before `before`)."""
+        waiting = [p for p in self.pending if p.t0 <= before]
+        return waiting[-1] if waiting else self.plan
+
+    def _switch(self, plan: Plan) -> None:
+        if self.ensemble_m is not None and isinstance(plan, LinearPlan):
+            members = self.plan.plans if isinstance(self.plan, EnsemblePlan) else \
+                [self.plan] if isinstance(self.plan, LinearPlan) else []
+            late, plan = plan.late, EnsemblePlan([p for p in members if p.end > plan.t0] + [plan], self.ensemble_m)
+            plan.late = late
+        old_pos, old_vel = self.plan.at(plan.t0)
+        new_pos, new_vel = plan.at(plan.t0)
+        self.joins.append(Join(plan.t0, float(np.abs(new_pos - old_pos).max()), float(np.abs(new_vel - old_vel).max()),
+                               plan.late))
+        self.misses += plan.late
+        self.plan = plan
+
+
 class Controller:
     """Setpoints at any rate from an agent, re-planned every `replan_every_s` (default: t_act control steps).
 
@@ -134,12 +178,10 @@ class Controller:
         self.agent, self.rate_hz, self.clock = agent, rate_hz, clock
         self.replan_every_s = replan_every_s if replan_every_s is not None else c.t_act * c.dt
         self.lock = threading.Lock()
-        self.plan: Plan = HoldPlan(start_pos)
-        self.pending: list[Plan] = []  # plans waiting for their start time, in order
+        self.stream = Stream(start_pos, ensemble_m)
+        self.recent: list[Plan] = []  # the last plans queued, each with its number `seq` (1, 2, ...) for serving
         self.rows: list[dict[str, np.ndarray]] = []  # observations, oldest first, with the commanded action
         self.latency_s = latency_s  # expected inference time: the given one, then the largest measured
-        self.ensemble_m = ensemble_m  # the baselines: temporal ensembling with this m (ACT: 0.01); None: off
-        self.misses, self.joins = 0, []
         if hasattr(agent.policy, "prodmp"):  # the setpoints' basis table, built here rather than in the first tick
             agent.policy.prodmp.table()
         self.generator = torch.Generator(device=agent.device).manual_seed(seed)
@@ -152,9 +194,21 @@ class Controller:
         """The commanded (pos, vel) at time t (default: now), switching to a waiting plan once its time comes."""
         t = self.clock() if t is None else t
         with self.lock:
-            while self.pending and t >= self.pending[0].t0:
-                self._switch(self.pending.pop(0))
-            return self.plan.at(t)
+            return self.stream.at(t)
+
+    @property
+    def joins(self) -> list[Join]:
+        return self.stream.joins
+
+    @property
+    def misses(self) -> int:
+        """Plans that arrived after their switch time."""
+        return self.stream.misses
+
+    def plans_after(self, seq: int) -> list[Plan]:
+        """The recent plans numbered above `seq`, oldest first (what a `PlanClient` has not seen yet)."""
+        with self.lock:
+            return [p for p in self.recent if p.seq > seq]
 
     def observe(self, obs: dict[str, np.ndarray], t: float | None = None) -> None:
         """Record the observation of the control step at time t (default: now); the previous step's commanded
@@ -183,7 +237,7 @@ class Controller:
         start = self.clock() if now is None else now
         t_switch = start + self.latency_s
         with self.lock:
-            pos, vel = self._last().at(t_switch)
+            pos, vel = self.stream.last().at(t_switch)
         began = time.perf_counter()
         plan = self._plan(history, pos, vel, t_switch)
         if latency_s is None and now is not None:
@@ -193,18 +247,13 @@ class Controller:
         with self.lock:
             plan.late = done > t_switch
             if plan.late:  # take over where it arrives, from the commanded state there
-                pos, vel = self._last(before=done).at(done)
+                pos, vel = self.stream.last(before=done).at(done)
                 plan = plan.restarted(done, pos, vel) if isinstance(plan, ProDMPPlan) else \
                     LinearPlan(plan.knots[1:], done, plan.dt, pos)
                 plan.late = True
-            # A plan still waiting (a late one, on a slow machine) takes over first: the expected latency is the
-            # largest measured, so a new plan never starts before it; one that would is dropped, never joined.
-            self.pending = [p for p in self.pending if p.t0 < plan.t0] + [plan]
-
-    def _last(self, before: float = float("inf")) -> Plan:
-        """The plan that the stream follows at the end of the waiting ones (those starting before `before`)."""
-        waiting = [p for p in self.pending if p.t0 <= before]
-        return waiting[-1] if waiting else self.plan
+            plan.seq = self.recent[-1].seq + 1 if self.recent else 1
+            self.stream.add(plan)
+            self.recent = [*self.recent[-15:], plan]
 
     def _plan(self, history: dict[str, np.ndarray], pos: np.ndarray, vel: np.ndarray, t0: float) -> Plan:
         """A chunk of the policy started at t0 from the commanded (pos, vel)."""
@@ -221,19 +270,6 @@ class Controller:
         chunk = agent.policy.predict(obs, init_pos, init_vel, images=images, generator=self.generator)
         raw = norm.denormalize(key, chunk[0].double().cpu().numpy())
         return LinearPlan(raw, t0, agent.policy.config.dt, pos)
-
-    def _switch(self, plan: Plan) -> None:
-        if self.ensemble_m is not None and isinstance(plan, LinearPlan):
-            members = self.plan.plans if isinstance(self.plan, EnsemblePlan) else \
-                [self.plan] if isinstance(self.plan, LinearPlan) else []
-            late, plan = plan.late, EnsemblePlan([p for p in members if p.end > plan.t0] + [plan], self.ensemble_m)
-            plan.late = late
-        old_pos, old_vel = self.plan.at(plan.t0)
-        new_pos, new_vel = plan.at(plan.t0)
-        self.joins.append(Join(plan.t0, float(np.abs(new_pos - old_pos).max()), float(np.abs(new_vel - old_vel).max()),
-                               plan.late))
-        self.misses += plan.late
-        self.plan = plan
 
     # -- the planning thread ----------------------------------------------------------------------------------------
 
@@ -256,6 +292,7 @@ class Controller:
             self._stop.wait(max(0.0, next_t - self.clock()))
 
 
-from mpdiff.serve import Client, Server  # noqa: E402  (the socket side; pyzmq is imported on use)
+from mpdiff.serve import Client, PlanClient, Server  # noqa: E402  (the socket side; pyzmq is imported on use)
 
-__all__ = ["Client", "Controller", "EnsemblePlan", "HoldPlan", "Join", "LinearPlan", "Plan", "ProDMPPlan", "Server"]
+__all__ = ["Client", "Controller", "EnsemblePlan", "HoldPlan", "Join", "LinearPlan", "Plan", "PlanClient", "ProDMPPlan",
+           "Server", "Stream"]

@@ -169,6 +169,13 @@ class ProDMP:
             raise ValueError(f"basis_bandwidth_factor must be > 0, got {basis_bandwidth_factor!r}")
         if num_basis_outside < 0 or (num_basis > 1 and num_basis - 2 * num_basis_outside - 1 <= 0):
             raise ValueError(f"num_basis_outside must be in [0, (num_basis - 2) / 2], got {num_basis_outside}")
+        ws_list = np.asarray(weights_scale, dtype=np.float64).tolist()
+        self.settings = {  # the arguments, as plain numbers: ProDMP(**p.settings) builds the same ProDMP elsewhere
+            "num_dof": int(num_dof), "num_basis": int(num_basis), "dt": float(dt), "traj_steps": int(traj_steps),
+            "alpha": float(alpha), "alpha_phase": float(alpha_phase),
+            "basis_bandwidth_factor": float(basis_bandwidth_factor), "relative_goal": bool(relative_goal),
+            "tau": None if tau is None else float(tau), "weights_scale": ws_list, "goal_scale": float(goal_scale),
+            "num_basis_outside": int(num_basis_outside), "auto_scale_basis": bool(auto_scale_basis)}
         self.num_dof, self.num_basis, self.traj_steps = int(num_dof), int(num_basis), int(traj_steps)
         self.dt, self.alpha, self.alpha_phase = float(dt), float(alpha), float(alpha_phase)
         self.tau = float(tau) if tau is not None else self.traj_steps * self.dt

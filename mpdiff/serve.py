@@ -1,13 +1,23 @@
-"""`mpdiff serve RUN --port P`: a trained agent behind a ZeroMQ socket, observations in, setpoints out.
+"""`mpdiff serve RUN --port P`: a trained agent behind a ZeroMQ socket, observations in, setpoints (or plans) out.
 
 Each client (a robot's control loop) gets its own `mpdiff.deploy.Controller` with a planning thread. Requests and
 replies are msgpack maps; every reply has "ok" (and "error" when false):
 
-    {"op": "start", "pos": [D floats]}           -> {"ok", "action_dim", "obs": {key: width}, "rate_hz"}
+    {"op": "start", "pos": [D floats]}           -> {"ok", "action_dim", "obs": {key: width}, "rate_hz", "dt", "t",
+                                                     "prodmp", "offset", "scale", "ensemble_m"}
     {"op": "observe", "obs": {key: [floats]}}    -> {"ok"}          once per control step, the task's keys
     {"op": "setpoint"}                           -> {"ok", "pos": [D], "vel": [D], "t"}
+    {"op": "plans", "after": n}                  -> {"ok", "plans": [plan, ...], "t"}   the plans numbered above n
     {"op": "stats"}                              -> {"ok", "misses", "joins", "latency_ms"}
     {"op": "stop"}                               -> {"ok"}          ends this client's controller
+
+Times ("t", a plan's "t0") are seconds on the server's monotonic clock. A client at 1 kHz should not ask for every
+setpoint (a round trip per tick: 9 % of ticks missed on BTM, docs/experiments/deployment.md) but for the plans,
+and decode them itself: `PlanClient` does, with the same `Stream` as the server's controller. A plan is
+{"seq", "t0", "late", "kind": "prodmp", "params": [P], "pos": [D], "vel": [D]} (MPD: the ProDMP parameters,
+normalised, started at the raw commanded state; decoded with `ProDMP(**prodmp)` and the action's offset and scale)
+or {"seq", "t0", "late", "kind": "linear", "dt", "knots": [(K + 1) D]} (a baseline's chunk after the commanded
+position at t0, row-major).
 
 A malformed request (not msgpack, not a map, unknown op, missing or extra keys, wrong widths, non-numbers, NaN,
 over `max_bytes`) gets {"ok": false, "error": "..."} and a line in the log; the server never stops for it, and one
@@ -59,11 +69,12 @@ def _floats(value: Any, width: int, what: str) -> np.ndarray:
 class Server:
     """The request loop of `mpdiff serve`; `serve_forever` until `close`."""
 
-    def __init__(self, agent: Agent, address: str, *, rate_hz: float = 1000.0, max_bytes: int = MAX_BYTES) -> None:
+    def __init__(self, agent: Agent, address: str, *, rate_hz: float = 1000.0, max_bytes: int = MAX_BYTES,
+                 ensemble_m: float | None = None) -> None:
         if agent.spec.image_keys:
             raise InputError("mpdiff serve: camera policies are not served yet (frames over the socket)")
         zmq, self.msgpack = _modules()
-        self.agent, self.rate_hz, self.max_bytes = agent, rate_hz, max_bytes
+        self.agent, self.rate_hz, self.max_bytes, self.ensemble_m = agent, rate_hz, max_bytes, ensemble_m
         self.obs_widths = {k: int(agent.normalizer.offset[k].size) for k in agent.spec.stored_keys
                            if k != agent.spec.action_key}
         self.action_dim = int(agent.normalizer.offset[agent.spec.action_key].size)
@@ -97,17 +108,23 @@ class Server:
         from mpdiff.deploy import Controller
 
         op = request["op"]
-        allowed = {"start": {"op", "pos"}, "observe": {"op", "obs"}, "setpoint": {"op"}, "stats": {"op"},
-                   "stop": {"op"}}
+        allowed = {"start": {"op", "pos"}, "observe": {"op", "obs"}, "setpoint": {"op"}, "plans": {"op", "after"},
+                   "stats": {"op"}, "stop": {"op"}}
         if op not in allowed:
             raise BadRequest(f"unknown op {op!r}; one of {', '.join(allowed)}")
         if set(request) != allowed[op]:
             raise BadRequest(f"{op}: expected the keys {sorted(allowed[op])}, got {sorted(request)}")
         if op == "start":
             self._stop(client)
-            ctrl = Controller(self.agent, _floats(request["pos"], self.action_dim, "pos"), rate_hz=self.rate_hz)
+            ctrl = Controller(self.agent, _floats(request["pos"], self.action_dim, "pos"), rate_hz=self.rate_hz,
+                              ensemble_m=self.ensemble_m)
             self.controllers[client] = ctrl
-            return {"ok": True, "action_dim": self.action_dim, "obs": self.obs_widths, "rate_hz": self.rate_hz}
+            key, policy = self.agent.spec.action_key, self.agent.policy
+            prodmp = policy.prodmp.settings if hasattr(policy, "prodmp") else None
+            return {"ok": True, "action_dim": self.action_dim, "obs": self.obs_widths, "rate_hz": self.rate_hz,
+                    "dt": policy.config.dt, "t": ctrl.clock(), "prodmp": prodmp, "ensemble_m": self.ensemble_m,
+                    "offset": self.agent.normalizer.offset[key].tolist(),
+                    "scale": self.agent.normalizer.scale[key].tolist()}
         ctrl = self.controllers.get(client)
         if ctrl is None:
             raise BadRequest(f'{op}: send {{"op": "start", "pos": [...]}} first')
@@ -124,6 +141,11 @@ class Server:
             t = ctrl.clock()
             pos, vel = ctrl.setpoint(t)
             return {"ok": True, "pos": pos.tolist(), "vel": vel.tolist(), "t": t}
+        if op == "plans":
+            after = request["after"]
+            if not isinstance(after, int) or isinstance(after, bool) or after < 0:
+                raise BadRequest("plans: after must be a plan number >= 0")
+            return {"ok": True, "plans": [plan_message(p) for p in ctrl.plans_after(after)], "t": ctrl.clock()}
         if op == "stats":
             return {"ok": True, "misses": ctrl.misses, "joins": len(ctrl.joins), "latency_ms": 1000 * ctrl.latency_s}
         self._stop(client)
@@ -161,6 +183,33 @@ class Server:
         if not self.socket.closed:
             self.socket.close()
             self.context.term()
+
+
+def plan_message(plan) -> dict:  # noqa: ANN001
+    """A Controller's plan as the "plans" reply carries it (see the module's docstring)."""
+    from mpdiff.deploy import LinearPlan, ProDMPPlan
+
+    head = {"seq": plan.seq, "t0": plan.t0, "late": bool(plan.late)}
+    if isinstance(plan, ProDMPPlan):
+        return {**head, "kind": "prodmp", "params": plan.params.tolist(), "pos": plan.pos.tolist(),
+                "vel": plan.vel.tolist()}
+    if isinstance(plan, LinearPlan):
+        return {**head, "kind": "linear", "dt": plan.dt, "knots": plan.knots.ravel().tolist()}
+    raise TypeError(f"no message for a {type(plan).__name__}")
+
+
+def plan_from_message(message: dict, prodmp, offset: np.ndarray, scale: np.ndarray):  # noqa: ANN001, ANN201
+    """The plan that `plan_message` described; `prodmp` decodes MPD's (None for the baselines)."""
+    from mpdiff.deploy import LinearPlan, ProDMPPlan
+
+    if message["kind"] == "prodmp":
+        plan = ProDMPPlan(prodmp, np.asarray(message["params"]), message["t0"], np.asarray(message["pos"]),
+                          np.asarray(message["vel"]), offset, scale)
+    else:
+        knots = np.asarray(message["knots"], np.float64).reshape(-1, len(offset))
+        plan = LinearPlan(knots[1:], message["t0"], message["dt"], knots[0])
+    plan.seq, plan.late = message["seq"], message["late"]
+    return plan
 
 
 class Client:
@@ -211,3 +260,132 @@ class Client:
     def close(self) -> None:
         self.socket.close()
         self.context.term()
+
+
+class PlanClient:
+    """A 1 kHz loop's side of `mpdiff serve` that receives the plans, not the setpoints: the server's controller
+    plans, this client keeps the same `mpdiff.deploy.Stream` of its plans and decodes setpoints itself (an MPD
+    setpoint through the ProDMP's basis table: tens of microseconds). `setpoint()` never waits on the socket: it
+    handles whatever replies have come, asks for new plans every `poll_s`, and answers from the plans it has.
+    `observe(obs)` sends without waiting. Times are the server's clock, estimated from the start request's round
+    trip (`offset`, s, added to this machine's monotonic clock; on loopback it is about zero).
+
+        client = PlanClient("tcp://127.0.0.1:5555")
+        client.start(pos)
+        every 1 ms:     pos, vel = client.setpoint()
+        every dt:       client.observe(obs)
+
+    An error reply raises RuntimeError with the server's message, at the call that receives it."""
+
+    def __init__(self, address: str, *, poll_s: float = 0.005, timeout_s: float = 5.0) -> None:
+        zmq, self.msgpack = _modules()
+        self.zmq, self.poll_s, self.timeout_s = zmq, poll_s, timeout_s
+        self.context = zmq.Context()
+        self.socket = self.context.socket(zmq.DEALER)  # requests go out without waiting for the replies
+        self.socket.setsockopt(zmq.LINGER, 0)
+        self.socket.connect(address)
+        self.waiting: list[tuple[str, float]] = []  # (op, time sent) of the requests not answered yet, in order
+        self.last_reply: dict = {}
+        self.seq, self.offset, self.last_poll = 0, 0.0, float("-inf")
+        self.stream = self.prodmp = self.action_offset = self.action_scale = None
+        self.poll_round_trips: list[float] = []  # s, from sending a plans request to handling its reply
+
+    def _send(self, message: dict) -> None:
+        self.socket.send(self.msgpack.packb(message))
+        self.waiting.append((message["op"], time.monotonic()))
+
+    def _receive(self, block: bool) -> bool:
+        """Handle one reply (waiting up to timeout_s when `block`); False when none has come."""
+        if block and not self.socket.poll(int(1000 * self.timeout_s)):
+            raise TimeoutError(f"no reply from the server in {self.timeout_s:g} s")
+        try:
+            payload = self.socket.recv(flags=0 if block else self.zmq.NOBLOCK)
+        except self.zmq.Again:
+            return False
+        reply = self.msgpack.unpackb(payload, raw=False)
+        op, sent = self.waiting.pop(0)
+        if not reply.get("ok"):
+            raise RuntimeError(f"{op}: {reply.get('error')}")
+        if op == "plans":
+            self.poll_round_trips.append(time.monotonic() - sent)
+            for message in reply["plans"]:
+                if message["seq"] > self.seq:
+                    self.stream.add(plan_from_message(message, self.prodmp, self.action_offset, self.action_scale))
+                    self.seq = message["seq"]
+        self.last_reply = reply
+        return True
+
+    def _call(self, message: dict) -> dict:
+        """Send and wait for the reply (handling the replies before it)."""
+        self._send(message)
+        while self.waiting:
+            self._receive(block=True)
+        return self.last_reply
+
+    def start(self, pos) -> dict:  # noqa: ANN001
+        """Begin at the raw position `pos` (D,); returns the server's start reply."""
+        from mpdiff.deploy import Stream
+        from mpdiff.prodmp import ProDMP
+
+        pos = np.asarray(pos, np.float64).ravel()
+        reply = self._call({"op": "start", "pos": pos.tolist()})
+        self.action_offset, self.action_scale = np.asarray(reply["offset"]), np.asarray(reply["scale"])
+        self.prodmp = ProDMP(**reply["prodmp"]) if reply["prodmp"] is not None else None
+        if self.prodmp is not None:
+            self.prodmp.table()  # built here, not in the first tick
+        self.stream, self.seq, self.last_poll = Stream(pos, reply["ensemble_m"]), 0, float("-inf")
+        # The server's clock: its time in the quickest of a few round trips, taken as their midpoint (NTP's way).
+        trips = []
+        for _ in range(5):
+            sent = time.monotonic()
+            t = self._call({"op": "plans", "after": 0})["t"]
+            received = time.monotonic()
+            trips.append((received - sent, t - (sent + received) / 2))
+        self.offset = min(trips)[1]
+        return reply
+
+    def observe(self, obs: dict) -> None:
+        """Send one control step's observation (the task's keys) without waiting for the reply."""
+        self._send({"op": "observe", "obs": {k: [float(v) for v in np.ravel(x)] for k, x in obs.items()}})
+
+    def pump(self) -> None:
+        """Handle the replies that have come; ask for new plans if none is asked for and poll_s has passed."""
+        while self.waiting and self._receive(block=False):
+            pass
+        now = time.monotonic()
+        if now - self.last_poll >= self.poll_s and all(op != "plans" for op, _ in self.waiting):
+            self._send({"op": "plans", "after": self.seq})
+            self.last_poll = now
+
+    def now(self) -> float:
+        """The server's clock, as estimated here."""
+        return time.monotonic() + self.offset
+
+    def setpoint(self, t: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The commanded (pos, vel) at t on the server's clock (default: now) from the plans received so far."""
+        if self.stream is None:
+            raise RuntimeError("setpoint: call start(pos) first")
+        self.pump()
+        return self.stream.at(self.now() if t is None else t)
+
+    def stats(self) -> dict:
+        """The server's stats of this client's controller."""
+        return self._call({"op": "stats"})
+
+    def latency_report(self) -> dict:
+        """Round trips of the plan polls so far (as seen from the loop, so to within one tick): median, p95, max
+        in ms."""
+        ms = 1000 * np.asarray(self.poll_round_trips)
+        return {"requests": int(ms.size), "median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)),
+                "max_ms": float(ms.max())}
+
+    def close(self) -> None:
+        """Stop this client's controller on the server (if it answers within timeout_s) and close the socket."""
+        try:
+            if self.stream is not None:
+                self._call({"op": "stop"})
+        except (TimeoutError, RuntimeError):
+            pass
+        finally:
+            self.socket.close()
+            self.context.term()

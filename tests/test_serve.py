@@ -7,19 +7,58 @@ import time
 import msgpack
 import numpy as np
 import pytest
-from test_deploy import OFFSET, agent
+from test_deploy import OFFSET, SCALE, agent
 
-from mpdiff.deploy import Client, Server
+from mpdiff.deploy import Client, PlanClient, Server
+
+
+def serving(name: str, **kwargs):  # noqa: ANN201
+    srv = Server(agent(name), "tcp://127.0.0.1:*", **kwargs)  # a free port
+    thread = threading.Thread(target=srv.serve_forever, kwargs={"poll_ms": 20}, daemon=True)
+    thread.start()
+    return srv, thread
 
 
 @pytest.fixture
 def server():
-    srv = Server(agent("mpd"), "tcp://127.0.0.1:*")  # a free port
-    thread = threading.Thread(target=srv.serve_forever, kwargs={"poll_ms": 20}, daemon=True)
-    thread.start()
+    srv, thread = serving("mpd")
     yield srv
     srv.close()
     thread.join(timeout=5)
+
+
+@pytest.mark.parametrize("name, ensemble_m", [("mpd", None), ("dp_t", 0.5)])
+def test_a_plan_client_decodes_the_same_stream_as_the_servers_controller(name: str, ensemble_m) -> None:  # noqa: ANN001
+    srv, thread = serving(name, ensemble_m=ensemble_m)
+    client = PlanClient(srv.address, poll_s=0.002)
+    client.start(OFFSET)
+    assert abs(client.offset) < 0.05  # one clock on loopback
+    start, k, worst = time.monotonic(), 0, 0.0
+    while time.monotonic() - start < 1.5:
+        if k % 100 == 0:
+            client.observe({"pos": np.array([np.sin(k / 1000), 0.0])})
+        began = time.perf_counter()
+        pos, vel = client.setpoint()
+        worst = max(worst, time.perf_counter() - began) if k > 100 else worst
+        assert pos.shape == (2,) and np.isfinite(vel).all()
+        k += 1
+        time.sleep(max(0.0, start + k * 1e-3 - time.monotonic()))
+    (ctrl,) = srv.controllers.values()
+    ctrl.stop()  # no new plans from here: the client catches up with the server's last
+    while client.seq < ctrl.recent[-1].seq:
+        client.setpoint()
+        time.sleep(0.002)
+    t0 = client.now()
+    for t in t0 + np.linspace(0.0, 1.0, 101):  # the rest of the stream, on both sides, joins included
+        np.testing.assert_allclose(client.setpoint(t), ctrl.setpoint(t), rtol=0, atol=1e-12)
+    joins = client.stream.joins
+    client.close()
+    srv.close()
+    thread.join(timeout=5)
+    assert len(joins) >= 2 and client.seq >= 2
+    if name == "mpd":  # C1 at every join, normalised units, as the in-process controller
+        assert all(j.pos_jump / SCALE.min() < 1e-6 and j.vel_jump / SCALE.min() < 1e-4 for j in joins)
+    assert worst < 0.05  # a setpoint never waits for the server (a generous bound for a loaded machine)
 
 
 def test_a_client_at_1khz_is_served_without_a_crash(server) -> None:
@@ -61,6 +100,8 @@ BAD = [
     msgpack.packb({"op": "observe", "obs": {"velocity": [0.0, 0.0]}}),  # wrong key
     msgpack.packb({"op": "observe", "obs": {"pos": [0.0, float("inf")]}}),  # inf
     b"\x00" * (2 << 20),  # oversized
+    msgpack.packb({"op": "plans"}),  # missing after
+    msgpack.packb({"op": "plans", "after": -1.5}),  # not a plan number
 ]
 
 
@@ -75,5 +116,5 @@ def test_malformed_requests_get_an_error_reply_and_the_server_keeps_serving(serv
         assert reply["ok"] is False and reply["error"], (i, reply)
         pos, _ = good.setpoint()  # the well-behaved client is still served
         assert np.isfinite(pos).all()
-    assert server.errors == len(BAD) == 20
+    assert server.errors == len(BAD) == 22
     good.close()
