@@ -275,7 +275,8 @@ class PlanClient:
         every 1 ms:     pos, vel = client.setpoint()
         every dt:       client.observe(obs)
 
-    An error reply raises RuntimeError with the server's message, at the call that receives it."""
+    An error reply raises RuntimeError with the server's message, at the call that receives it; a request
+    unanswered for timeout_s raises TimeoutError (the stream would otherwise hold its last plan for ever)."""
 
     def __init__(self, address: str, *, poll_s: float = 0.005, timeout_s: float = 5.0) -> None:
         zmq, self.msgpack = _modules()
@@ -353,6 +354,8 @@ class PlanClient:
         while self.waiting and self._receive(block=False):
             pass
         now = time.monotonic()
+        if self.waiting and now - self.waiting[0][1] > self.timeout_s:
+            raise TimeoutError(f"no reply from the server in {self.timeout_s:g} s ({self.waiting[0][0]} request)")
         if now - self.last_poll >= self.poll_s and all(op != "plans" for op, _ in self.waiting):
             self._send({"op": "plans", "after": self.seq})
             self.last_poll = now

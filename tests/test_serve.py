@@ -34,7 +34,7 @@ def test_a_plan_client_decodes_the_same_stream_as_the_servers_controller(name: s
     client.start(OFFSET)
     assert abs(client.offset) < 0.05  # one clock on loopback
     start, k, worst = time.monotonic(), 0, 0.0
-    while time.monotonic() - start < 1.5:
+    while time.monotonic() - start < 1.5 or (joined(srv) < 2 and time.monotonic() - start < 20):  # slow machines
         if k % 100 == 0:
             client.observe({"pos": np.array([np.sin(k / 1000), 0.0])})
         began = time.perf_counter()
@@ -61,11 +61,16 @@ def test_a_plan_client_decodes_the_same_stream_as_the_servers_controller(name: s
     assert worst < 0.05  # a setpoint never waits for the server (a generous bound for a loaded machine)
 
 
+def joined(srv: Server) -> int:
+    """Joins so far of the one client's controller on the server (in this process)."""
+    return sum(len(c.joins) for c in list(srv.controllers.values()))
+
+
 def test_a_client_at_1khz_is_served_without_a_crash(server) -> None:
     client = Client(server.address)
     assert client.start(OFFSET)["action_dim"] == 2
     start, k = time.monotonic(), 0
-    while time.monotonic() - start < 1.5:
+    while time.monotonic() - start < 1.5 or (joined(server) < 2 and time.monotonic() - start < 20):  # slow machines
         if k % 100 == 0:
             client.observe({"pos": np.zeros(2)})
         pos, vel = client.setpoint()
@@ -118,3 +123,20 @@ def test_malformed_requests_get_an_error_reply_and_the_server_keeps_serving(serv
         assert np.isfinite(pos).all()
     assert server.errors == len(BAD) == 22
     good.close()
+
+
+def test_a_plan_client_raises_when_the_server_stops_answering() -> None:
+    srv, thread = serving("mpd")
+    client = PlanClient(srv.address, poll_s=0.002, timeout_s=0.3)
+    client.start(OFFSET)
+    srv.close()
+    thread.join(timeout=5)
+    start = time.monotonic()
+    with pytest.raises(TimeoutError, match="no reply"):
+        while time.monotonic() - start < 5:
+            pos, _ = client.setpoint()  # meanwhile it holds its start position
+            np.testing.assert_allclose(pos, OFFSET)
+            time.sleep(0.001)
+    assert time.monotonic() - start < 2
+    client.socket.close()
+    client.context.term()
