@@ -91,3 +91,22 @@ def test_wilson_interval_and_mode_entropy() -> None:
     assert mode_entropy(list(range(24))) == pytest.approx(1.0)  # every mode once
     assert mode_entropy([3] * 10) == 0.0 and mode_entropy([]) == 0.0
     assert mode_entropy([0, 1]) == pytest.approx(math.log(2) / math.log(24))
+
+
+def test_join_velocity_jump_at_a_controllers_switch_times() -> None:
+    from mpdiff.eval.metrics import chunk_join_velocity_jump, join_velocity_jump
+
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(40, 3))
+    # joins on the samples: the same as the fixed-period measure (its q starts after the initial state)
+    times = [k * 0.1 for k in range(6, 40, 6)]
+    assert join_velocity_jump(q, 0.1, times) == pytest.approx(chunk_join_velocity_jump(q[1:], 0.1, 6), rel=1e-12)
+    # a join between samples: straight lines at velocity v1 until t_j, v2 after, sampled every h
+    h, t_j = 0.02, 0.537
+    v1, v2 = np.array([1.0, -2.0]), np.array([3.0, 0.5])
+    t = h * np.arange(60)
+    line = np.where(t[:, None] < t_j, t[:, None] * v1, t_j * v1 + (t[:, None] - t_j) * v2)
+    assert join_velocity_jump(line, h, [t_j]) == pytest.approx(np.linalg.norm(v2 - v1), rel=1e-9)
+    # the fixed-period measure at the wrong places sees no jump at all: what --controller used to report
+    assert chunk_join_velocity_jump(line[1:], h, 5) < 1e-9
+    assert join_velocity_jump(line, h, [10.0]) == 0.0  # after the stream's end: skipped
