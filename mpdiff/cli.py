@@ -17,7 +17,7 @@ from mpdiff.runtime import DEFAULT_THREADS
 from mpdiff.tasks import EXPERT_TASKS, TASKS
 
 TASK_NAMES = tuple(TASKS)
-LATENCY_POLICIES = (*POLICY_NAMES, "mpd_cm")  # the trainable policies and the distilled one-step MPD
+ALL_POLICIES = (*POLICY_NAMES, "mpd_cm")  # the four policies and the one-step MPD (distilled or consistency-trained)
 
 
 def _one_of(names: tuple[str, ...]) -> str:
@@ -124,8 +124,8 @@ def _add_latency(sub: argparse._SubParsersAction) -> None:
         description="Time `predict` at batch 1 for fresh policies (random weights; latency does not depend on them)"
                     " and ProDMP decoding alone, and print a table with the machine named.",
         epilog="example:\n  mpdiff latency --policy mpd --preset paper --obs-dim 16 --action-dim 4")
-    lat.add_argument("--policy", default="mpd", choices=(*LATENCY_POLICIES, "all"), metavar="NAME",
-                     help=f"policy to time: one of {', '.join(LATENCY_POLICIES)} (mpd_cm: the one-step MPD of"
+    lat.add_argument("--policy", default="mpd", choices=(*ALL_POLICIES, "all"), metavar="NAME",
+                     help=f"policy to time: one of {', '.join(ALL_POLICIES)} (mpd_cm: the one-step MPD of"
                           " mpdiff distill) or all")
     lat.add_argument("--preset", default="paper", choices=(*PRESET_NAMES, "all"), metavar="PRESET",
                      help=f"model profile: one of {', '.join(PRESET_NAMES)} or all (default paper, unlike train's"
@@ -164,8 +164,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--task", default=None, choices=TASK_NAMES, metavar="TASK",
                     help=f"the task ({_one_of(TASK_NAMES)}): its dataset description when DIR has no dataset.yaml,"
                          " its presets (presets/tasks.yaml) and, with train.eval_every > 0, its rollouts")
-    tr.add_argument("--policy", default="mpd", choices=POLICY_NAMES, metavar="NAME",
-                    help=f"one of {', '.join(POLICY_NAMES)}")
+    tr.add_argument("--policy", default="mpd", choices=ALL_POLICIES, metavar="NAME",
+                    help=f"one of {', '.join(POLICY_NAMES)}, or mpd_cm with --consistency.method=training: a one-step "
+                         "MPD trained from scratch by consistency training (mpdiff distill makes one from an MPD run)")
     tr.add_argument("--preset", default="cpu", choices=PRESET_NAMES, metavar="PRESET",
                     help="model and budget profile: paper (the paper's, for a GPU), cpu (2 cores), tiny (tests); "
                          "a task may refine it (presets/tasks.yaml: with --task oa, cpu MPD uses its own recipe "
@@ -609,7 +610,7 @@ def _cmd_latency(args: argparse.Namespace, extra: list[str]) -> int:
     from mpdiff.runtime import machine_info, resolve_device
 
     device = resolve_device(args.device)
-    names = LATENCY_POLICIES if args.policy == "all" else (args.policy,)
+    names = ALL_POLICIES if args.policy == "all" else (args.policy,)
     presets = PRESET_NAMES if args.preset == "all" else (args.preset,)
     rows = [prodmp_latency(calls=args.calls, warmup=args.warmup, device=device),
             prodmp_latency(dense_dt=0.001, calls=args.calls, warmup=args.warmup, device=device)]

@@ -35,7 +35,7 @@ from mpdiff.data.windows import Windows, fit_normalizer, make_windows, split_dem
 from mpdiff.errors import InputError
 from mpdiff.io import write_bytes_atomic, write_json_atomic
 from mpdiff.policies.base import Policy
-from mpdiff.policies.registry import POLICIES, PRESETS, build_policy, policy_config
+from mpdiff.policies.registry import POLICIES, PRESET_OF, PRESETS, build_policy, policy_config
 from mpdiff.runtime import machine_info
 
 log = logging.getLogger(__name__)
@@ -134,8 +134,9 @@ def resolve_config(data: str, policy_name: str, preset: str = "cpu", task: str |
     obs_dim = sum(int(demos[0].arrays[spec.velocities.get(k, k)][0].size)
                   for k in spec.obs_keys)
     action_dim = int(demos[0].arrays[spec.action_key][0].size)
-    policy_over = merge(task_presets.get("policy", {}).get(policy_name, {}),
-                        task_presets.get("policy_by_profile", {}).get(preset, {}).get(policy_name, {}))
+    profile_of = PRESET_OF.get(policy_name, policy_name)  # a task's refinements of MPD apply to its one-step form
+    policy_over = merge(task_presets.get("policy", {}).get(profile_of, {}),
+                        task_presets.get("policy_by_profile", {}).get(preset, {}).get(profile_of, {}))
     policy_over = merge(policy_over, over)
     policy_over["dt"] = spec.dt
     if spec.image_keys:

@@ -155,3 +155,59 @@ def test_the_boundary_skip_has_its_width() -> None:
         width = w or student.config.diffusion.sigma_data
         torch.testing.assert_close(d[w], width**2 / ((sigma - 0.05) ** 2 + width**2))
     assert d[0.0][0] == d[0.05][0] == 1.0 and d[0.05][2] < 0.01 < d[0.0][2]  # the narrow one lets F speak at 1
+
+
+def test_consistency_training_regresses_onto_the_target_network_at_the_noised_demonstration() -> None:
+    """consistency.method=training (no teacher): the aim is f_target(target + sigma_n eps) with the eps of
+    x_{n+1} = target + sigma_{n+1} eps, an independent computation of the same draws; and a few gradient steps
+    lower the loss."""
+    from mpdiff.data.toy import bimodal_batch
+    from mpdiff.diffusion.karras import append_dims
+
+    torch.manual_seed(0)
+    student = mpdiff.make_policy("mpd_cm", obs_dim=2, action_dim=2, preset="tiny",
+                                 overrides={"consistency.method": "training"}).train()
+    c = student.config
+    batch = bimodal_batch(32, c.t_obs, c.t_pred, c.dt, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        loss = student.compute_loss(batch, generator=torch.Generator().manual_seed(1))  # no teacher needed
+        g = torch.Generator().manual_seed(1)  # the same draws, in the loss's order
+        target, pos, vel = batch["action"][:, -c.t_pred:], batch["init_pos"], batch["init_vel"]
+        n = torch.randint(0, len(student.levels) - 1, (32,), generator=g)
+        sigma, sigma_up = student.levels[n].float(), student.levels[n + 1].float()
+        eps = torch.randn(target.shape, generator=g)
+        state = student.encode(batch["obs"])
+        aim, _ = student.consistency(target + append_dims(sigma, 3) * eps, sigma, state, pos, vel, net=student.target)
+        out, _ = student.consistency(target + append_dims(sigma_up, 3) * eps, sigma_up, state, pos, vel)
+    assert loss.item() == pytest.approx((out - aim).pow(2).mean().item(), rel=1e-5)
+    optimiser = torch.optim.Adam(student.net.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(30):
+        loss = student.compute_loss(batch, generator=torch.Generator().manual_seed(1))
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        losses.append(loss.item())
+    assert np.isfinite(losses).all() and losses[-1] < losses[0]
+    with pytest.raises(mpdiff.errors.InputError, match="no teacher"):  # a distillation still needs its teacher
+        mpdiff.make_policy("mpd_cm", obs_dim=2, action_dim=2, preset="tiny").compute_loss(batch)
+
+
+def test_train_command_trains_a_consistency_model_from_scratch(tmp_path: Path) -> None:
+    data = _write_demos(tmp_path / "data")
+    run = tmp_path / "ct"
+    assert main(["train", "--data", str(data), "--policy", "mpd_cm", "--preset", "tiny", "--steps", "4",
+                 "--out", str(run), "--no-progress", "--consistency.method=training"]) == 0
+    config = json.loads((run / "config.json").read_text())
+    assert config["policy_name"] == "mpd_cm" and config["policy"]["consistency"]["method"] == "training"
+    agent = mpdiff.load(run, checkpoint="last")
+    assert agent.policy.config.consistency.sample_steps == 1
+
+
+def test_a_tasks_refinements_of_mpd_apply_to_its_one_step_form(tmp_path: Path) -> None:
+    from mpdiff.train import resolve_config
+
+    data = _write_demos(tmp_path / "data")
+    mpd, _ = resolve_config(str(data), "mpd", "cpu", task="btm")
+    cm, _ = resolve_config(str(data), "mpd_cm", "cpu", task="btm")
+    assert mpd.policy["t_act"] == cm.policy["t_act"] == 6  # presets/tasks.yaml: btm, cpu, mpd

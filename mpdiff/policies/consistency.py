@@ -16,6 +16,10 @@ step of the teacher's probability-flow ODE (Euler or Heun) takes it to sigma_n, 
 regressed onto the target network (an EMA of the student, decay `target_decay`, no gradient) at sigma_n, the
 distance taken in trajectory space (the decoded chunks, normalised action units). The teacher is loaded from its
 run (`consistency.teacher`) when the loss first needs it, so `mpdiff train --resume` carries a distillation on.
+
+Consistency training (`consistency.method: training`, Song et al. 2023 §5) needs no teacher: the ODE step is
+replaced by its unbiased estimate from the demonstrated chunk itself, x_n = target + sigma_n eps with the same eps
+as x_{n+1}, so the student learns from scratch (`mpdiff train --policy mpd_cm --consistency.method=training`).
 """
 
 from __future__ import annotations
@@ -32,13 +36,15 @@ from mpdiff.nets.conditions import Cond, conditions_by_level
 from mpdiff.policies.mpd import MPDConfig, MPDPolicy
 
 SOLVERS = ("euler", "heun")
+METHODS = ("distillation", "training")
 _TEACHERS: dict[tuple[str, str], MPDPolicy] = {}  # (run, checkpoint) -> the loaded teacher
 
 
 @dataclass(frozen=True)
 class ConsistencyConfig:
-    """Consistency distillation of an MPD teacher; `mpdiff distill` fills `teacher`."""
+    """Consistency distillation of an MPD teacher (`mpdiff distill` fills `teacher`), or consistency training."""
 
+    method: str = "distillation"  # distillation (from `teacher`) | training (from scratch, no teacher)
     teacher: str = ""  # the teacher's run directory (an MPD run)
     teacher_checkpoint: str = "last"
     num_levels: int = 18  # N noise levels (Karras, rho 7) from sigma_min to sigma_max for the ODE steps
@@ -50,6 +56,8 @@ class ConsistencyConfig:
     # 0.05 lets the student start as the teacher's denoiser above 2 sigma_min: 98 against 91-93/100 on BTM)
 
     def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"consistency.method must be one of {METHODS}, got {self.method!r}")
         if self.num_levels < 2:
             raise ValueError(f"consistency.num_levels must be >= 2, got {self.num_levels}")
         if not 0.0 <= self.target_decay < 1.0:
@@ -148,7 +156,10 @@ class MPDConsistencyPolicy(MPDPolicy):
         noise = torch.randn(target.shape, generator=generator, device=target.device, dtype=target.dtype)
         x_up = target + append_dims(sigma_up, target.dim()) * noise
         with torch.no_grad():
-            x = self._ode_step(x_up, sigma_up, sigma, state, pos, vel)
+            if self.config.consistency.method == "training":  # the ODE step's estimate from the data (same noise)
+                x = target + append_dims(sigma, target.dim()) * noise
+            else:
+                x = self._ode_step(x_up, sigma_up, sigma, state, pos, vel)
             aim, _ = self.consistency(x, sigma, state, pos, vel, net=self.target)
         out, _ = self.consistency(x_up, sigma_up, state, pos, vel)
         return (out - aim).pow(2).mean()
