@@ -89,7 +89,8 @@ def line(seed: int, r: dict) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("task", choices=tuple(TASKS))
-    parser.add_argument("policy", choices=POLICY_NAMES)
+    parser.add_argument("policy", choices=(*POLICY_NAMES, "mpd_cm"),
+                        help="a policy; mpd_cm with --consistency.method=training: one-step MPD trained from scratch")
     parser.add_argument("--data", required=True, help="demonstrations (oa: ../shared/data/obstacle_avoidance)")
     parser.add_argument("--seeds", type=int, default=3, help="training seeds F .. F+K-1")
     parser.add_argument("--first-seed", type=int, default=0, metavar="F", help="the first training seed")
