@@ -120,6 +120,7 @@ class Join:
     pos_jump: float  # max over DoF of |new pos - old pos| at t
     vel_jump: float  # max over DoF of |new vel - old vel| at t
     late: bool  # the plan arrived after its switch time (a deadline miss)
+    vel_change: np.ndarray  # (D,) new vel - old vel at t
 
 
 class Stream:
@@ -159,7 +160,7 @@ class Stream:
         old_pos, old_vel = self.plan.at(plan.t0)
         new_pos, new_vel = plan.at(plan.t0)
         self.joins.append(Join(plan.t0, float(np.abs(new_pos - old_pos).max()), float(np.abs(new_vel - old_vel).max()),
-                               plan.late))
+                               plan.late, new_vel - old_vel))
         self.misses += plan.late
         self.plan = plan
 

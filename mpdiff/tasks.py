@@ -45,6 +45,10 @@ class TaskView:
         """(..., D) raw actions or states -> [-1, 1] over the action box."""
         return 2.0 * (np.asarray(raw, np.float64) - self.low) / (self.high - self.low) - 1.0
 
+    def normalise_velocity(self, raw: np.ndarray) -> np.ndarray:
+        """(..., D) raw velocities (or differences) -> the units of `normalise`."""
+        return 2.0 * np.asarray(raw, np.float64) / (self.high - self.low)
+
     def commanded(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """(D,) the commanded state of one observation, as an action (the action history before the first step)."""
         if self.start is not None:

@@ -118,8 +118,14 @@ def test_a_rollout_through_the_controller_executes_its_stream() -> None:
     assert ep.failure is None and ep.late_plans >= 1 and ep.chunks >= 2
     stream = np.concatenate(ep.stream)  # (steps x 5, 4) setpoints at 50 Hz
     assert stream.shape == (1 + ep.steps * 5, 4) and np.isfinite(stream).all()  # the start, then 5 per step
-    # the metrics measure the chunk joins where the controller switched, not every t_act steps
-    assert ep.join_times and np.all(np.diff(ep.join_times) > 0) and ep.join_times[0] > 0
+    # the metrics take the joins where the controller switched (not every t_act steps): MPD's are C1
+    from mpdiff.eval.evaluate import episode_records
+    from mpdiff.tasks import get_task
+
+    (record,), _ = episode_records([ep], get_task("btm").view(), 3, 5, 50.0)
+    assert len(ep.join_vel_changes) >= 1
+    m = record["metrics"]
+    assert m["hr_chunk_join_velocity_jump"] < 1e-6 and m["chunk_join_velocity_jump"] < 1e-6
 
 
 def test_temporal_ensembling_averages_the_chunks_that_cover_a_time() -> None:

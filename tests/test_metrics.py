@@ -93,20 +93,13 @@ def test_wilson_interval_and_mode_entropy() -> None:
     assert mode_entropy([0, 1]) == pytest.approx(math.log(2) / math.log(24))
 
 
-def test_join_velocity_jump_at_a_controllers_switch_times() -> None:
-    from mpdiff.eval.metrics import chunk_join_velocity_jump, join_velocity_jump
 
-    rng = np.random.default_rng(0)
-    q = rng.normal(size=(40, 3))
-    # joins on the samples: the same as the fixed-period measure (its q starts after the initial state)
-    times = [k * 0.1 for k in range(6, 40, 6)]
-    assert join_velocity_jump(q, 0.1, times) == pytest.approx(chunk_join_velocity_jump(q[1:], 0.1, 6), rel=1e-12)
-    # a join between samples: straight lines at velocity v1 until t_j, v2 after, sampled every h
-    h, t_j = 0.02, 0.537
-    v1, v2 = np.array([1.0, -2.0]), np.array([3.0, 0.5])
-    t = h * np.arange(60)
-    line = np.where(t[:, None] < t_j, t[:, None] * v1, t_j * v1 + (t[:, None] - t_j) * v2)
-    assert join_velocity_jump(line, h, [t_j]) == pytest.approx(np.linalg.norm(v2 - v1), rel=1e-9)
-    # the fixed-period measure at the wrong places sees no jump at all: what --controller used to report
-    assert chunk_join_velocity_jump(line[1:], h, 5) < 1e-9
-    assert join_velocity_jump(line, h, [10.0]) == 0.0  # after the stream's end: skipped
+def test_join_velocity_jump_of_a_controllers_joins() -> None:
+    from mpdiff.eval.metrics import join_velocity_jump
+    from mpdiff.tasks import get_task
+
+    changes = np.array([[3.0, 4.0], [0.0, 1.0]])
+    assert join_velocity_jump(changes) == pytest.approx(3.0) and join_velocity_jump(np.zeros((0, 2))) == 0.0
+    view = get_task("oa").view()
+    x, dv = np.array([0.45, 0.1]), np.array([0.2, -0.05])
+    np.testing.assert_allclose(view.normalise_velocity(dv), view.normalise(x + dv) - view.normalise(x), atol=1e-12)

@@ -141,10 +141,11 @@ def episode_records(episodes: list[Episode], view: TaskView, t_act: int, per_ste
             record |= view.results(ep.infos)
             paths[f"ep_{ep.index:04d}"] = view.tips(arrays)
         if ep.failure is None and ep.steps >= 1:
-            record["metrics"] = episode_metrics(arrays, view, t_act, ep.join_times)
+            record["metrics"] = episode_metrics(arrays, view, t_act, ep.join_vel_changes)
             if per_step is not None:
                 stream = np.concatenate(ep.stream)[: (ep.steps - 1) * per_step + 1]
-                record["metrics"] |= stream_metrics(stream, view, control_hz, t_act * per_step, ep.join_times)
+                record["metrics"] |= stream_metrics(stream, view, control_hz, t_act * per_step,
+                                                     ep.join_vel_changes)
         records.append(record)
     return records, paths
 

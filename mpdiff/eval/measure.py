@@ -34,31 +34,33 @@ def motion_metrics(q: np.ndarray, dt: float, prefix: str = "") -> dict[str, floa
 
 
 def episode_metrics(episode: dict[str, np.ndarray], view: TaskView, t_act: int | None = None,
-                    join_times: list[float] | None = None) -> dict[str, float]:
+                    join_vel_changes: np.ndarray | None = None) -> dict[str, float]:
     """The motion metrics of one episode (rows = control steps), at the control rate. With t_act, also the
-    chunk-join velocity jump at every t_act-th step, or with join_times (s from the reset: a controller's switch
-    times) at those. The tissue metric only when the episode holds the task's tissue key."""
+    chunk-join velocity jump at every t_act-th step, measured on the steps, or with join_vel_changes (J, D) raw
+    units per second (a controller's joins: the plans' velocity changes at its switch times) from those. The
+    tissue metric only when the episode holds the task's tissue key."""
     q = view.normalise(view.state(episode))
     out = {"episode_length": float(len(q)), "path_length": path_length(view.tips(episode)),
            **motion_metrics(q, view.dt)}
     if view.tissue is not None and view.tissue_key in episode:
         out["tissue_acceleration"] = view.tissue(episode, view.dt)
-    if join_times is not None:  # row k is the commanded state at time k dt
-        out["chunk_join_velocity_jump"] = join_velocity_jump(q, view.dt, join_times)
+    if join_vel_changes is not None:
+        out["chunk_join_velocity_jump"] = join_velocity_jump(view.normalise_velocity(join_vel_changes))
     elif t_act is not None:  # row 0 is the state before the first action: q[1:][k] is the result of action k
         out["chunk_join_velocity_jump"] = chunk_join_velocity_jump(q[1:], view.dt, t_act)
     return out
 
 
 def stream_metrics(stream: np.ndarray, view: TaskView, rate_hz: float, join_every: int | None = None,
-                   join_times: list[float] | None = None) -> dict[str, float]:
+                   join_vel_changes: np.ndarray | None = None) -> dict[str, float]:
     """Motion metrics of a high-rate setpoint stream (S, D) raw units at rate_hz, prefixed hr_. The stream starts
     with the state before the first setpoint; with join_every (setpoints per executed chunk), also the chunk-join
-    velocity jump on the stream, or with join_times (s from the stream's start) at those times."""
+    velocity jump on the stream, or with join_vel_changes as `episode_metrics`' (a controller's joins happen
+    between the stream's samples, where differences of samples would mix the jump with the acceleration)."""
     q = view.normalise(stream)
     out = motion_metrics(q, 1.0 / rate_hz, prefix="hr_")
-    if join_times is not None:
-        out["hr_chunk_join_velocity_jump"] = join_velocity_jump(q, 1.0 / rate_hz, join_times)
+    if join_vel_changes is not None:
+        out["hr_chunk_join_velocity_jump"] = join_velocity_jump(view.normalise_velocity(join_vel_changes))
     elif join_every is not None:
         out["hr_chunk_join_velocity_jump"] = chunk_join_velocity_jump(q[1:], 1.0 / rate_hz, join_every)
     return out

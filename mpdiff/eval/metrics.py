@@ -84,21 +84,11 @@ def chunk_join_velocity_jump(q: np.ndarray, dt: float, t_act: int) -> float:
     return float(np.mean([np.linalg.norm(v[k - 1] - v[k - 2]) for k in joins]))
 
 
-def join_velocity_jump(q: np.ndarray, dt: float, times: list[float]) -> float:
-    """Mean |v_after - v_before| at chunk joins at arbitrary `times` (s; a controller's switch times): q (K, D)
-    normalised with q[i] at time i dt; v_after is the velocity of the first whole step from the join on, v_before
-    that of the last whole step before it (the step that straddles a join between samples is left out). Joins
-    without a step on either side are skipped; 0 without a join. At joins on the samples (t = k dt) it equals
-    `chunk_join_velocity_jump`."""
-    v = np.diff(np.asarray(q, np.float64), axis=0) / dt  # v[j]: from sample j to j + 1
-    jumps = []
-    for t in times:
-        u = t / dt
-        k = int(np.ceil(u - 1e-9))  # the first sample at or after the join
-        before = k - 1 if abs(u - k) < 1e-9 else k - 2
-        if before >= 0 and k < len(v):
-            jumps.append(np.linalg.norm(v[k] - v[before]))
-    return float(np.mean(jumps)) if jumps else 0.0
+def join_velocity_jump(vel_changes: np.ndarray) -> float:
+    """Mean |v_after - v_before| over chunk joins given as the velocity changes themselves (J, D) normalised units
+    per second (a controller's joins, from its plans' velocities at each switch time); 0 without a join."""
+    vel_changes = np.asarray(vel_changes, np.float64)
+    return float(np.linalg.norm(vel_changes, axis=-1).mean()) if len(vel_changes) else 0.0
 
 
 def mode_entropy(modes: list[int], num_modes: int = MODES_OA) -> float:

@@ -71,7 +71,7 @@ class Episode:
     failure: str | None = None  # why the episode could not finish (worker crash, timeout, error)
     chunks: int = 0
     late_plans: int = 0  # with the controller: plans that arrived after their switch time
-    join_times: list[float] | None = None  # with the controller: its switch times between chunks (s from the reset)
+    join_vel_changes: np.ndarray | None = None  # with the controller: (J, D) velocity change at each chunk join
 
     @property
     def steps(self) -> int:
@@ -175,8 +175,10 @@ class _Loop:
         ep = slot.episode
         ep.failure = failure
         ep.success = failure is None and bool(ep.infos and ep.infos[-1].get("is_success", False))
-        if slot.controller is not None:  # the first join leaves the hold at the start, not a chunk
-            ep.join_times = [j.t for j in slot.controller.joins[1:]]
+        if slot.controller is not None:  # the joins the episode executed; the first leaves the start's hold
+            end = ep.steps * self.view.dt
+            changes = [j.vel_change for j in slot.controller.joins[1:] if j.t < end]
+            ep.join_vel_changes = np.array(changes).reshape(len(changes), -1)
         self.done[ep.index] = ep
         slot.episode = None
         self.bar.update(1)
