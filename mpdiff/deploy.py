@@ -14,7 +14,8 @@ reads the commanded state (pos, vel) of the current plan at t_s and asks the pol
   With `ensemble_m` the overlapping chunks are averaged instead (ACT's temporal ensembling).
 
 Times are seconds on the controller's clock; positions and velocities are the agent's raw action units (per
-second for velocities). A chunk's action k is aligned to t_s + k dt.
+second for velocities). A chunk's action k is aligned to t_s + k dt. The plans and their joins live in a `Stream`;
+behind `mpdiff serve`, `PlanClient` keeps a copy of the server's stream on the robot's side.
 """
 
 from __future__ import annotations
