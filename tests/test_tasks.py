@@ -70,11 +70,11 @@ def test_the_policy_names_of_the_command_line_are_the_registrys() -> None:
     from mpdiff.policies import POLICY_NAMES
     from mpdiff.policies.registry import POLICIES
 
-    assert tuple(POLICIES) == (*POLICY_NAMES, "mpd_cm")  # the one-step MPD is made by `mpdiff distill`, not trained
+    assert tuple(POLICIES) == (*POLICY_NAMES, "mpd_cm")  # the one-step MPD: mpdiff distill, or consistency training
     sub = next(a for a in _build_parser()._actions if isinstance(a, argparse._SubParsersAction))
-    for command in ("train", "quickstart"):
-        policy = next(a for a in sub.choices[command]._actions if "--policy" in a.option_strings)
-        assert tuple(policy.choices) == POLICY_NAMES
+    choices = {command: tuple(next(a for a in sub.choices[command]._actions if "--policy" in a.option_strings).choices)
+               for command in ("train", "quickstart")}
+    assert choices == {"train": tuple(POLICIES), "quickstart": POLICY_NAMES}
 
 
 def _documented_observations(doc: str) -> dict[str, tuple[int, ...]]:
