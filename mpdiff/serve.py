@@ -185,6 +185,13 @@ class Server:
             self.context.term()
 
 
+def _report(round_trips: list[float]) -> dict:
+    """Round trips (s) -> their count and median, p95 and max in ms."""
+    ms = 1000 * np.asarray(round_trips)
+    return {"requests": int(ms.size), "median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)),
+            "max_ms": float(ms.max())}
+
+
 def plan_message(plan) -> dict:  # noqa: ANN001
     """A Controller's plan as the "plans" reply carries it (see the module's docstring)."""
     from mpdiff.deploy import LinearPlan, ProDMPPlan
@@ -253,9 +260,7 @@ class Client:
 
     def latency_report(self) -> dict:
         """Round-trip times of the requests so far: median, p95 and max in ms."""
-        ms = 1000 * np.asarray(self.round_trips)
-        return {"requests": int(ms.size), "median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)),
-                "max_ms": float(ms.max())}
+        return _report(self.round_trips)
 
     def close(self) -> None:
         self.socket.close()
@@ -267,8 +272,8 @@ class PlanClient:
     plans, this client keeps the same `mpdiff.deploy.Stream` of its plans and decodes setpoints itself (an MPD
     setpoint through the ProDMP's basis table: tens of microseconds). `setpoint()` never waits on the socket: it
     handles whatever replies have come, asks for new plans every `poll_s`, and answers from the plans it has.
-    `observe(obs)` sends without waiting. Times are the server's clock, estimated from the start request's round
-    trip (`offset`, s, added to this machine's monotonic clock; on loopback it is about zero).
+    `observe(obs)` sends without waiting. Times are the server's clock, estimated at `start` from the quickest of
+    five round trips (`offset`, s, added to this machine's monotonic clock; on loopback it is about zero).
 
         client = PlanClient("tcp://127.0.0.1:5555")
         client.start(pos)
@@ -378,9 +383,7 @@ class PlanClient:
     def latency_report(self) -> dict:
         """Round trips of the plan polls so far (as seen from the loop, so to within one tick): median, p95, max
         in ms."""
-        ms = 1000 * np.asarray(self.poll_round_trips)
-        return {"requests": int(ms.size), "median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)),
-                "max_ms": float(ms.max())}
+        return _report(self.poll_round_trips)
 
     def close(self) -> None:
         """Stop this client's controller on the server (if it answers within timeout_s) and close the socket."""

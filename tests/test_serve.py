@@ -138,5 +138,4 @@ def test_a_plan_client_raises_when_the_server_stops_answering() -> None:
             np.testing.assert_allclose(pos, OFFSET)
             time.sleep(0.001)
     assert time.monotonic() - start < 2
-    client.socket.close()
-    client.context.term()
+    client.close()  # its stop request times out too; the socket is closed all the same
