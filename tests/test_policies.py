@@ -305,6 +305,12 @@ def test_mpd_condition_on_init_lets_the_network_see_the_start() -> None:
             _, params = policy.denoise(x, sigma, obs, pos, vel)
             _, moved = policy.denoise(x, sigma, obs, pos + 0.1, vel - 0.5)
             assert torch.equal(params, moved) != on, (backbone, on)
+    # init_vel_steps k: the network sees the start velocity k times larger, as if init_vel were k times larger
+    policy = mpdiff.make_policy("mpd", obs_dim=2, action_dim=2, preset="tiny", overrides={"condition_on_init": True})
+    scaled = mpdiff.make_policy("mpd", obs_dim=2, action_dim=2, preset="tiny",
+                                overrides={"condition_on_init": True, "init_vel_steps": 12.0})
+    state = torch.randn(4, 3, 8)
+    torch.testing.assert_close(scaled._state(state, pos, vel), policy._state(state, pos, 12.0 * vel))
 
 
 @pytest.mark.parametrize("backbone", ["transformer", "mlp", "unet"])

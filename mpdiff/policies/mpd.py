@@ -64,7 +64,8 @@ class MPDConfig(PolicyConfig):
     net: TransformerConfig = field(default_factory=TransformerConfig)
     mlp: MLPConfig = field(default_factory=MLPConfig)
     unet: UNetConfig = field(default_factory=UNetConfig)
-    condition_on_init: bool = False  # also give the network init_pos and init_vel * dt (the ProDMP's start)
+    condition_on_init: bool = False  # also give the network init_pos and init_vel * init_vel_steps * dt (the start)
+    init_vel_steps: float = 1.0  # the start velocity as the displacement over this many control steps (1: one step)
     readout: str = "last"  # transformer: the last token (the authors') or "flat" (all tokens) -> ProDMP parameters
     precond: str = "trajectory"  # trajectory: c_skip 0, c_out 1 (the authors'); edm: EDM's around fit(x) (see above)
     loss_weighting: str = "none"  # none: MSE of D (the authors'); edm: lambda = 1 / c_out^2 (with precond edm)
@@ -134,11 +135,12 @@ class MPDPolicy(Policy):
 
     def _state(self, state: Tensor, init_pos: Tensor, init_vel: Tensor) -> Tensor:
         """The network's condition tokens (B, t_obs, O'): the encoded observations, with condition_on_init also
-        the ProDMP's start (init_pos, init_vel dt) on every token."""
-        if not self.config.condition_on_init:
+        the ProDMP's start (init_pos, init_vel init_vel_steps dt) on every token."""
+        c = self.config
+        if not c.condition_on_init:
             return state
-        start = torch.cat([init_pos, init_vel * self.config.dt], dim=-1)[:, None].expand(-1, state.shape[1], -1)
-        return torch.cat([state, start], dim=-1)
+        start = torch.cat([init_pos, init_vel * (c.init_vel_steps * c.dt)], dim=-1)
+        return torch.cat([state, start[:, None].expand(-1, state.shape[1], -1)], dim=-1)
 
     def _loss(self, batch: dict[str, Tensor], state: Tensor, generator: torch.Generator | None) -> Tensor:
         target = batch["action"][:, -self.config.t_pred:]  # a_t .. a_{t + t_pred - 1}
