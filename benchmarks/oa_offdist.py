@@ -7,6 +7,10 @@ row's left obstacle; drifting left between the rows), each a t_obs = 3 history a
 commanded positions equal to the observed ones, it samples chunks (sampling seeds 0, 1, ...) and prints the
 lateral displacement at each chunk's end (mm): its mean, mean magnitude, the share within 5 mm (undecided) and a
 histogram over -60 .. 60 mm in 10 mm bins. A policy that decides late moves sideways too little here.
+
+Then, between the rows at x 0.47 m, which of its inputs a policy's turn follows: the mean lateral displacement with
+a leftward drift of 3 mm per step in neither, only the observed positions, only the commanded actions (the ProDMP's
+start, init_pos and init_vel), or both.
 """
 
 from __future__ import annotations
@@ -48,6 +52,16 @@ def main() -> None:
             counts, _ = np.histogram(ends, bins=np.arange(-60, 61, 10))
             print(f"  {name}: mean {ends.mean():+.1f}, |.| mean {np.abs(ends).mean():.1f} mm, within 5 mm "
                   f"{np.mean(np.abs(ends) < 5):.2f}, histogram {counts.tolist()}")
+        x, y, vy = 0.47, 0.03, 0.005
+        means = []
+        for name, obs_vx, act_vx in (("neither", 0.0, 0.0), ("observations", -0.003, 0.0),
+                                     ("commanded actions", 0.0, -0.003), ("both", -0.003, -0.003)):
+            observed, commanded = (np.array([[x - 2 * v, y - 2 * vy], [x - v, y - vy], [x, y]])
+                                   for v in (obs_vx, act_vx))
+            ends = [agent.act({"agent_pos": observed, "action": commanded},
+                              generator=torch.Generator().manual_seed(s))[-1, 0] - x for s in range(args.samples)]
+            means.append(f"{name} {1000 * np.mean(ends):+.1f}")
+        print("  drifting left in: " + ", ".join(means) + " mm")
 
 
 if __name__ == "__main__":
