@@ -29,6 +29,11 @@ STATES = (("straight at row 1 (x .50, y -.19)", 0.50, -0.19, 0.0, 0.006),
           ("between rows, drifting left (x .47, y .03)", 0.47, 0.03, -0.003, 0.005))
 
 
+def history(x: float, y: float, vx: float, vy: float) -> np.ndarray:
+    """(3, 2) positions ending at (x, y), moving (vx, vy) per control step."""
+    return np.array([[x - 2 * vx, y - 2 * vy], [x - vx, y - vy], [x, y]])
+
+
 def lateral_ends(agent, rows: np.ndarray, samples: int) -> np.ndarray:  # noqa: ANN001
     """(samples,) mm: x at the end of each sampled chunk minus x now, from the (3, 2) position history."""
     ends = [agent.act({"agent_pos": rows, "action": rows}, generator=torch.Generator().manual_seed(s))[-1, 0]
@@ -47,7 +52,7 @@ def main() -> None:
         agent = mpdiff.load(run, checkpoint=args.checkpoint)
         print(f"== {run} ({type(agent.policy.net).__name__}, {args.checkpoint})")
         for name, x, y, vx, vy in STATES:
-            rows = np.array([[x - 2 * vx, y - 2 * vy], [x - vx, y - vy], [x, y]])
+            rows = history(x, y, vx, vy)
             ends = lateral_ends(agent, rows, args.samples)
             counts, _ = np.histogram(ends, bins=np.arange(-60, 61, 10))
             print(f"  {name}: mean {ends.mean():+.1f}, |.| mean {np.abs(ends).mean():.1f} mm, within 5 mm "
@@ -56,8 +61,7 @@ def main() -> None:
         means = []
         for name, obs_vx, act_vx in (("neither", 0.0, 0.0), ("observations", -0.003, 0.0),
                                      ("commanded actions", 0.0, -0.003), ("both", -0.003, -0.003)):
-            observed, commanded = (np.array([[x - 2 * v, y - 2 * vy], [x - v, y - vy], [x, y]])
-                                   for v in (obs_vx, act_vx))
+            observed, commanded = history(x, y, obs_vx, vy), history(x, y, act_vx, vy)
             ends = [agent.act({"agent_pos": observed, "action": commanded},
                               generator=torch.Generator().manual_seed(s))[-1, 0] - x for s in range(args.samples)]
             means.append(f"{name} {1000 * np.mean(ends):+.1f}")

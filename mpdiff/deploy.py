@@ -119,9 +119,13 @@ class Join:
 
     t: float
     pos_jump: float  # max over DoF of |new pos - old pos| at t
-    vel_jump: float  # max over DoF of |new vel - old vel| at t
-    late: bool  # the plan arrived after its switch time (a deadline miss)
     vel_change: np.ndarray  # (D,) new vel - old vel at t
+    late: bool  # the plan arrived after its switch time (a deadline miss)
+
+    @property
+    def vel_jump(self) -> float:
+        """max over DoF of |new vel - old vel| at t."""
+        return float(np.abs(self.vel_change).max())
 
 
 class Stream:
@@ -160,8 +164,7 @@ class Stream:
             plan.late = late
         old_pos, old_vel = self.plan.at(plan.t0)
         new_pos, new_vel = plan.at(plan.t0)
-        self.joins.append(Join(plan.t0, float(np.abs(new_pos - old_pos).max()), float(np.abs(new_vel - old_vel).max()),
-                               plan.late, new_vel - old_vel))
+        self.joins.append(Join(plan.t0, float(np.abs(new_pos - old_pos).max()), new_vel - old_vel, plan.late))
         self.misses += plan.late
         self.plan = plan
 
