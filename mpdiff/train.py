@@ -381,6 +381,7 @@ class Trainer:
         self.step, self.best = 0, {"score": -math.inf, "step": None}
         self.by_eval = eval_hook is not None and tc.eval_every > 0  # closed-loop success chooses `best`
         self.window_loss, self.window_count, self.last_log, self.last_mean = 0.0, 0, time.perf_counter(), math.nan
+        self.window_grad_sum, self.window_grad_max = 0.0, 0.0  # gradient norms before clipping, since the last log
         self.last_plot = time.perf_counter()  # a run shorter than PLOT_EVERY_S draws one plot, its last
 
     def start(self) -> None:
@@ -417,7 +418,8 @@ class Trainer:
         if "cuda" in ckpt["rng"] and self.device.type == "cuda":
             torch.cuda.set_rng_state(ckpt["rng"]["cuda"], self.device)
         self.step, self.best = ckpt["state"]["step"], ckpt["state"]["best"]
-        self.window_loss, self.window_count = ckpt["state"].get("log_window", (0.0, 0))
+        self.window_loss, self.window_count, *grads = ckpt["state"].get("log_window", (0.0, 0))
+        self.window_grad_sum, self.window_grad_max = grads if grads else (0.0, 0.0)
         self.metrics = _Metrics(self.run_dir / "metrics.jsonl", self.ddp.main, self.step)
         self.last_log = time.perf_counter()
 
@@ -436,7 +438,11 @@ class Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.cfg.train.grad_clip:
-            torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.cfg.train.grad_clip)
+            norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.cfg.train.grad_clip)
+        else:
+            norm = torch.nn.utils.get_total_norm([p.grad for p in self.policy.parameters() if p.grad is not None])
+        self.window_grad_sum = self.window_grad_sum + norm.detach()
+        self.window_grad_max = torch.maximum(torch.as_tensor(self.window_grad_max, device=norm.device), norm.detach())
         self.optimizer.step()
         self.scheduler.step()
         self.ema.update_parameters(self.policy)
@@ -450,12 +456,15 @@ class Trainer:
         self.window_loss += loss
         self.window_count += 1
         if step % tc.log_every == 0 or step == tc.steps:
-            logged = self.last_mean = float(self.window_loss) / self.window_count  # the loop's only host sync
+            logged = self.last_mean = float(self.window_loss) / self.window_count  # the loop's only host syncs
             now = time.perf_counter()
             self.metrics.write({"step": step, "kind": "train", "loss": logged,
+                                "grad_norm": float(self.window_grad_sum) / self.window_count,
+                                "grad_norm_max": float(self.window_grad_max),
                                 "lr": self.scheduler.get_last_lr()[0],
                                 "steps_per_s": self.window_count / max(now - self.last_log, 1e-9)})
             self.window_loss, self.window_count, self.last_log = 0.0, 0, now
+            self.window_grad_sum, self.window_grad_max = 0.0, 0.0
         improved = False
         if self.val_windows is not None and tc.val_every and (step % tc.val_every == 0 or step == tc.steps):
             val = validate(self.ema.module, self.val_windows, self.policy.config.optim.batch_size, tc.seed + 7,
@@ -483,7 +492,8 @@ class Trainer:
             return
         # The partial logging window travels too, so that the first log after a resume averages the same steps.
         state = {"step": self.step, "best": self.best, "scheduler": self.scheduler.state_dict(),
-                 "policy_name": self.cfg.policy_name, "log_window": [float(self.window_loss), self.window_count]}
+                 "policy_name": self.cfg.policy_name, "log_window": [float(self.window_loss), self.window_count,
+                                                     float(self.window_grad_sum), float(self.window_grad_max)]}
         save_checkpoint(self.run_dir / "checkpoints" / name, model=self.policy.state_dict(),
                         ema=self.ema.state_dict(), optimizer=self.optimizer.state_dict(),
                         rng=_rng_state(self.noise, self.device), state=state)

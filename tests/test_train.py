@@ -107,9 +107,11 @@ def test_sigkill_then_resume_reproduces_the_uninterrupted_losses(tmp_path: Path)
                              text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert main([*TRAIN[3:], *args, "--out", str(straight)]) == 0  # in this process: one start-up less
-    a = [(r["step"], r["loss"]) for r in records(straight, "train")]
-    b = [(r["step"], r["loss"]) for r in records(killed, "train")]
+    keys = ("step", "loss", "grad_norm", "grad_norm_max")
+    a = [tuple(r[k] for k in keys) for r in records(straight, "train")]
+    b = [tuple(r[k] for k in keys) for r in records(killed, "train")]
     assert a == b  # bit for bit: same batches, noise, dropout and optimiser state
+    assert all(r[3] > 0 and r[2] <= r[3] * (1 + 1e-9) for r in a)  # a window's mean norm is at most its largest
     assert [r["loss"] for r in records(straight, "val")] == [r["loss"] for r in records(killed, "val")]
 
 
