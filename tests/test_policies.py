@@ -278,6 +278,22 @@ def test_adaln_gates_start_closed_and_the_batched_conditions_carry_the_modulatio
                                    rtol=1e-5, atol=1e-6)
 
 
+def test_memory_norm_and_fan_in_embeddings_give_the_condition_unit_scale_at_init() -> None:
+    # With the reference's N(0, 0.02) init a few-dimensional observation reaches the cross-attention memory at the
+    # 1e-3 scale (three small linear maps, no norm); net.memory_norm and net.embed_init="fan_in" make it O(1).
+    def memory_std(**net: object) -> float:
+        torch.manual_seed(0)
+        policy = mpdiff.make_policy("mpd", obs_dim=2, action_dim=2, preset="tiny", overrides={"net": net}).eval()
+        obs = torch.randn(64, policy.config.t_obs, 2)
+        kv = policy.net.condition(torch.rand(64), obs)[0]  # the first block's keys and values of the memory
+        return float(kv[1].std())
+
+    assert memory_std() < 0.01
+    assert memory_std(memory_norm=True, embed_init="fan_in") > 10 * memory_std()
+    with pytest.raises(ValueError, match="embed_init"):
+        mpdiff.make_policy("mpd", obs_dim=2, action_dim=2, preset="tiny", overrides={"net": {"embed_init": "xavier"}})
+
+
 @pytest.mark.parametrize("name", ["mpd", "beso", "dp_t"])
 def test_conditions_computed_for_all_levels_at_once_give_the_same_network_output(name: str) -> None:
     # In eval mode the batched conditions also take the absorbed inference form of the cross-attention.

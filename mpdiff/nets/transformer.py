@@ -36,6 +36,8 @@ class TransformerConfig:
     sigma_factor: int = 4  # hidden width of the sigma-embedding MLP = sigma_factor * E
     causal: bool = True  # causal self-attention over the action tokens (the authors', Diffusion Policy's)
     adaln: bool = False  # also modulate each block by the whole condition (DiT's adaLN-Zero), beside cross-attention
+    memory_norm: bool = False  # LayerNorm on the cross-attention memory (as a pre-LN encoder's final norm)
+    embed_init: str = "gpt"  # input embeddings: "gpt" N(0, 0.02) (the reference's) or "fan_in" (torch's default)
 
     def __post_init__(self) -> None:
         for name in ("n_layers", "n_heads", "d_model", "ff_factor", "sigma_factor"):
@@ -48,6 +50,8 @@ class TransformerConfig:
                 raise ValueError(f"net.{name} must be in [0, 1), got {getattr(self, name)}")
         if self.n_cond_layers < 0:
             raise ValueError(f"net.n_cond_layers must be >= 0, got {self.n_cond_layers}")
+        if self.embed_init not in ("gpt", "fan_in"):
+            raise ValueError(f"net.embed_init must be 'gpt' or 'fan_in', got {self.embed_init!r}")
 
 
 class SelfAttention(nn.Module):
@@ -215,6 +219,7 @@ class CausalTransformer(nn.Module):
             layer = nn.TransformerEncoderLayer(E, cfg.n_heads, 4 * E, cfg.dropout_attn, "gelu", batch_first=True,
                                                norm_first=True)
             self.cond_encoder = nn.TransformerEncoder(layer, cfg.n_cond_layers, enable_nested_tensor=False)
+        self.memory_norm = nn.LayerNorm(E) if cfg.memory_norm else nn.Identity()
         self.blocks = nn.ModuleList(DecoderBlock(cfg) for _ in range(cfg.n_layers))
         if cfg.adaln:  # the whole memory -> one vector -> each block's modulation, zero at init (DiT)
             self.cond_vector = nn.Sequential(nn.Flatten(), nn.Linear((1 + t_obs) * E, E), nn.SiLU())
@@ -228,6 +233,9 @@ class CausalTransformer(nn.Module):
         self.apply(_init_weights)
         nn.init.normal_(self.cond_pos, std=0.02)
         nn.init.normal_(self.action_pos, std=0.02)
+        if cfg.embed_init == "fan_in":  # a unit input gives an O(1) embedding whatever its width (O: 2 on OA)
+            self.obs_emb.reset_parameters()
+            self.action_emb.reset_parameters()
         for layer in getattr(self, "modulation", ()):
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
@@ -241,7 +249,7 @@ class CausalTransformer(nn.Module):
         absorbed: in the inference form of CrossAttention.absorb."""
         sigma_token = self.sigma_emb(c_noise)[:, None]  # (B, 1, E)
         cond = torch.cat([sigma_token, self.obs_emb(obs)], dim=1) + self.cond_pos  # (B, 1 + t_obs, E)
-        memory = self.cond_encoder(self.drop(cond))
+        memory = self.memory_norm(self.cond_encoder(self.drop(cond)))
         kvs = [block.cross_attn.memory_kv(memory) for block in self.blocks]
         if absorbed:
             kvs = [block.cross_attn.absorb(kv) for block, kv in zip(self.blocks, kvs, strict=True)]
