@@ -238,7 +238,8 @@ class _Metrics:
 
 
 def plot_losses(records: list[dict], path: Path) -> None:
-    """Training and validation loss against step, log scale, written atomically as a PNG."""
+    """Training and validation loss against step, log scale, and below it the gradient norm before clipping
+    (mean and max per logging window) where the records have it; written atomically as a PNG."""
     import io
 
     import matplotlib
@@ -246,17 +247,28 @@ def plot_losses(records: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
+    grads = [r for r in records if r.get("kind") == "train" and "grad_norm" in r]
+    fig, axes = plt.subplots(2 if grads else 1, 1, figsize=(6, 5.5 if grads else 3.5), dpi=120, sharex=True,
+                             squeeze=False, height_ratios=[2, 1] if grads else None)
+    ax = axes[0, 0]
     for kind, style in (("train", "-"), ("val", "o-")):
         rows = [r for r in records if r.get("kind") == kind and "loss" in r]
         if rows:
             ax.plot([r["step"] for r in rows], [r["loss"] for r in rows], style, label=kind, ms=3)
     ax.set_yscale("log")
-    ax.set_xlabel("optimiser step")
     ax.set_ylabel("loss")
-    ax.grid(alpha=0.3)
     if ax.lines:
         ax.legend()
+    if grads:
+        steps = [r["step"] for r in grads]
+        axes[1, 0].plot(steps, [r["grad_norm_max"] for r in grads], lw=0.8, alpha=0.6, label="max")
+        axes[1, 0].plot(steps, [r["grad_norm"] for r in grads], lw=1.0, label="mean")
+        axes[1, 0].set_yscale("log")
+        axes[1, 0].set_ylabel("gradient norm")
+        axes[1, 0].legend(fontsize=7)
+    for a in axes[:, 0]:
+        a.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("optimiser step")
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
