@@ -55,6 +55,7 @@ class TrainConfig:
     eval_episodes: int = 48  # episodes per closed-loop evaluation
     eval_min_entropy: float = 0.7  # with modes (oa): the normalised mode entropy the score asks for (eval.select)
     grad_clip: float = 0.0  # max gradient norm (0: off, as the reference)
+    obs_noise: float = 0.0  # std of a random offset added to each window's whole observation history (normalised)
     deviation_windows: int = 256  # validation windows sampled for the start/end-point deviation
 
     def __post_init__(self) -> None:
@@ -64,8 +65,9 @@ class TrainConfig:
         for name in ("val_every", "checkpoint_every", "eval_every", "deviation_windows"):
             if getattr(self, name) < 0:
                 raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
-        if self.grad_clip < 0:
-            raise ValueError(f"train.grad_clip must be >= 0, got {self.grad_clip}")
+        for name in ("grad_clip", "obs_noise"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.eval_min_entropy <= 1.0:
             raise ValueError(f"train.eval_min_entropy must be in [0, 1], got {self.eval_min_entropy}")
 
@@ -442,7 +444,12 @@ class Trainer:
             self.sampler.set_epoch(self.epoch)
             self.order = torch.tensor(list(self.sampler), device=self.device)
         position = self.step % self.batches_per_epoch
-        return self.windows.batch(self.order[position * self.batch_per_rank:(position + 1) * self.batch_per_rank])
+        batch = self.windows.batch(self.order[position * self.batch_per_rank:(position + 1) * self.batch_per_rank])
+        if self.cfg.train.obs_noise:  # one offset per window: the history moves, its velocities stay exact
+            obs = batch["obs"]
+            offset = torch.randn(obs.shape[0], 1, obs.shape[2], generator=self.noise, device=obs.device)
+            batch = {**batch, "obs": obs + self.cfg.train.obs_noise * offset}
+        return batch
 
     def optimise(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """Loss, backward, clip, optimiser and schedule step, EMA update; returns the (detached) loss."""

@@ -215,3 +215,23 @@ def test_selection_rollouts_reset_on_seeds_that_evaluation_does_not_use(monkeypa
     assert cfg.reset_seed == select.SELECT_RESET_SEED and cfg.seed == select.SELECT_SEED + 3
     selection = range(cfg.reset_seed, cfg.reset_seed + cfg.episodes)
     assert not set(selection) & set(range(RESET_SEED, RESET_SEED + 10_000)) and min(selection) > 10_000
+
+
+@needs_oa
+def test_obs_noise_shifts_each_windows_history_by_one_offset(tmp_path: Path) -> None:
+    # train.obs_noise: a random offset per window on the normalised observations, the same on all t_obs steps, so
+    # the history's differences (its velocities) stay exact; the actions and the ProDMP start are untouched.
+    from mpdiff.train import Trainer
+
+    batches = {}
+    for noise in (0.0, 0.05):
+        cfg, demos = resolve_config(str(OA), "mpd", "tiny", task="oa", num_demos=4,
+                                    overrides={"train.obs_noise": noise})
+        trainer = Trainer(cfg, tmp_path / str(noise), demos=demos, device=torch.device("cpu"), eval_hook=None)
+        batches[noise] = trainer.next_batch()
+    clean, noisy = batches[0.0], batches[0.05]
+    shift = noisy["obs"] - clean["obs"]  # (B, t_obs, O)
+    torch.testing.assert_close(shift, shift[:, :1].expand_as(shift))
+    assert 0.02 < float(shift[:, 0].std()) < 0.08
+    for key in ("action", "init_pos", "init_vel"):
+        torch.testing.assert_close(noisy[key], clean[key], rtol=0, atol=0)
