@@ -2,11 +2,12 @@
 
     python benchmarks/oa_offdist.py RUN [RUN ...] [--checkpoint best|last] [--samples 64]
 
-From four synthetic states (straight at the first row's obstacle, 19 and 15 cm before it; straight at the second
-row's left obstacle; drifting left between the rows), each a t_obs = 3 history at about 0.18 m/s with the
-commanded positions equal to the observed ones, it samples chunks (sampling seeds 0, 1, ...) and prints the
-lateral displacement at each chunk's end (mm): its mean, mean magnitude, the share within 5 mm (undecided) and a
-histogram over -60 .. 60 mm in 10 mm bins. A policy that decides late moves sideways too little here.
+From five synthetic states (at rest where every episode starts; straight at the first row's obstacle, 19 and 15
+cm before it; straight at the second row's left obstacle; drifting left between the rows), each a t_obs = 3
+history (at rest, or at about 0.18 m/s) with the commanded positions equal to the observed ones, it samples chunks
+(sampling seeds 0, 1, ...) and prints the lateral displacement at each chunk's end (mm): its mean, mean
+magnitude, the share within 5 mm (undecided) and a histogram over -60 .. 60 mm in 10 mm bins. A policy that
+decides late moves sideways too little here.
 
 Then, between the rows at x 0.47 m, which of its inputs a policy's turn follows: the mean lateral displacement with
 a leftward drift of 3 mm per step in neither, only the observed positions, only the commanded actions (the ProDMP's
@@ -23,7 +24,8 @@ import torch
 import mpdiff
 
 # name, x, y (m), velocity per control step (m)
-STATES = (("straight at row 1 (x .50, y -.19)", 0.50, -0.19, 0.0, 0.006),
+STATES = (("at rest at the start (x .525, y -.28)", 0.525, -0.28, 0.0, 0.0),
+          ("straight at row 1 (x .50, y -.19)", 0.50, -0.19, 0.0, 0.006),
           ("straight at row 1, closer (y -.15)", 0.50, -0.15, 0.0, 0.006),
           ("straight at row 2's left obstacle (x .425, y .03)", 0.425, 0.03, 0.0, 0.006),
           ("between rows, drifting left (x .47, y .03)", 0.47, 0.03, -0.003, 0.005))
