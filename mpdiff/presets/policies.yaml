@@ -15,7 +15,10 @@
 #      original BESO's; the MPD authors' plain MSE of D is `none`) with its noise levels (ln sigma centred on
 #      ln sigma_data = ln 0.5, sigma_max 1). BESO and DP-T train at lr 5e-4 after 500 warm-up steps (the authors
 #      give both the same optimiser), MPD at 5e-4 after its 500: at the authors' 1e-4 they are far from converged
-#      within a CPU budget.
+#      within a CPU budget. BESO and DP-T put a LayerNorm on their cross-attention memory (`net.memory_norm`; the
+#      authors' has none, `--net.memory_norm=false`): with the N(0, 0.02) init a few observation features reach
+#      it at the 1e-3 scale. DP-T then succeeded 300/300 on BTM (three seeds) against 277/300, and 96/100 against
+#      54/100 on RT (seed 0); BESO 286/300 against 261/300 on BTM (three seeds).
 #      Measured in docs/experiments/learning.md.
 #      Cameras (`mpdiff train --obs rgb`): frames resized to 96 and cropped to 84 (the paper: 256 and 224), through a
 #      ResNet-18 of a quarter of the width (stem 16 channels, 0.7 M parameters with its keypoint head): an MPD
@@ -42,13 +45,13 @@ beso:
   paper: {}
   cpu:
     images: {resize: [96, 96], crop: [84, 84], width: 16}
-    net: {n_layers: 4, d_model: 128, dropout_attn: 0.0, causal: false}
+    net: {n_layers: 4, d_model: 128, dropout_attn: 0.0, causal: false, memory_norm: true}
     loss_weighting: edm
     diffusion: {loc: -0.6931471805599453, sigma_max: 1.0}
     optim: {batch_size: 64, lr: 0.0005, warmup_steps: 500}
   tiny:
     images: {resize: [72, 72], crop: [64, 64], width: 16, features: 32}
-    net: {n_layers: 2, d_model: 64, n_heads: 4, dropout_attn: 0.0, causal: false}
+    net: {n_layers: 2, d_model: 64, n_heads: 4, dropout_attn: 0.0, causal: false, memory_norm: true}
     loss_weighting: edm
     diffusion: {loc: -0.6931471805599453, sigma_max: 1.0}
     optim: {batch_size: 64, warmup_steps: 20, lr: 0.001}
@@ -56,11 +59,11 @@ dp_t:
   paper: {}
   cpu:
     images: {resize: [96, 96], crop: [84, 84], width: 16}
-    net: {n_layers: 4, d_model: 128, dropout_attn: 0.1, causal: false}
+    net: {n_layers: 4, d_model: 128, dropout_attn: 0.1, causal: false, memory_norm: true}
     optim: {batch_size: 64, lr: 0.0005, warmup_steps: 500}
   tiny:
     images: {resize: [72, 72], crop: [64, 64], width: 16, features: 32}
-    net: {n_layers: 2, d_model: 64, n_heads: 4, dropout_attn: 0.0, causal: false}
+    net: {n_layers: 2, d_model: 64, n_heads: 4, dropout_attn: 0.0, causal: false, memory_norm: true}
     optim: {batch_size: 64, warmup_steps: 20, lr: 0.001}
 dp_c:
   paper: {}
