@@ -17,8 +17,8 @@
 #      give both the same optimiser), MPD at 5e-4 after its 500: at the authors' 1e-4 they are far from converged
 #      within a CPU budget. BESO and DP-T put a LayerNorm on their cross-attention memory (`net.memory_norm`; the
 #      authors' has none, `--net.memory_norm=false`): with the N(0, 0.02) init a few observation features reach
-#      it at the 1e-3 scale. DP-T then succeeded 300/300 on BTM (three seeds) against 277/300, and 194/200 against
-#      104/200 on RT (two seeds each); BESO 286/300 against 261/300 on BTM (three seeds).
+#      it at the 1e-3 scale. DP-T then succeeded 300/300 on BTM (three seeds) against 277/300, and 292/300 against
+#      104/200 on RT (three and two seeds); BESO 286/300 against 261/300 on BTM (three seeds).
 #      Measured in docs/experiments/learning.md.
 #      Cameras (`mpdiff train --obs rgb`): frames resized to 96 and cropped to 84 (the paper: 256 and 224), through a
 #      ResNet-18 of a quarter of the width (stem 16 channels, 0.7 M parameters with its keypoint head): an MPD
