@@ -461,7 +461,7 @@ class Trainer:
         else:
             norm = torch.nn.utils.get_total_norm([p.grad for p in self.policy.parameters() if p.grad is not None])
         self.window_grad_sum = self.window_grad_sum + norm.detach()
-        self.window_grad_max = torch.maximum(torch.as_tensor(self.window_grad_max, device=norm.device), norm.detach())
+        self.window_grad_max = norm.detach().clamp(min=self.window_grad_max)  # float or tensor: no host sync
         self.optimizer.step()
         self.scheduler.step()
         self.ema.update_parameters(self.policy)
