@@ -329,6 +329,22 @@ def test_mpd_condition_on_init_lets_the_network_see_the_start() -> None:
     torch.testing.assert_close(scaled._state(state, pos, vel), policy._state(state, pos, 12.0 * vel))
 
 
+def test_mpd_flat_obs_tokens_give_one_condition_token_of_the_whole_history() -> None:
+    # obs_tokens "flat": the memory holds the noise token and one token of the history, oldest first, then the start.
+    pos, vel = torch.randn(4, 2), torch.randn(4, 2)
+    state = torch.randn(4, 3, 2)
+    policy = mpdiff.make_policy("mpd", obs_dim=2, action_dim=2, preset="tiny",
+                                overrides={"obs_tokens": "flat", "condition_on_init": True}).eval()
+    tokens = policy._state(state, pos, vel)
+    start = torch.cat([pos, vel * policy.config.dt], dim=-1)
+    torch.testing.assert_close(tokens, torch.cat([state.flatten(1), start], dim=-1)[:, None])
+    assert policy.net.condition(torch.rand(4), tokens)[0][0].shape[2] == 2  # keys of 1 + 1 memory tokens
+    chunk = policy.predict(state, pos, vel, generator=torch.Generator().manual_seed(0))
+    assert chunk.shape == (4, policy.config.t_pred, 2) and torch.isfinite(chunk).all()
+    with pytest.raises(ValueError, match="obs_tokens"):
+        mpdiff.make_policy("mpd", obs_dim=2, action_dim=2, preset="tiny", overrides={"obs_tokens": "pooled"})
+
+
 @pytest.mark.parametrize("backbone", ["transformer", "mlp", "unet"])
 def test_mpd_conditions_per_level_give_the_same_chunks(backbone: str) -> None:
     # predict() precomputes the network's condition for every level; the denoiser without it must agree.

@@ -66,6 +66,8 @@ class MPDConfig(PolicyConfig):
     unet: UNetConfig = field(default_factory=UNetConfig)
     condition_on_init: bool = False  # also give the network init_pos and init_vel * init_vel_steps * dt (the start)
     init_vel_steps: float = 1.0  # the start velocity as the displacement over this many control steps (1: one step)
+    obs_tokens: str = "steps"  # steps: one condition token per observation step (the authors'); flat: one token of
+    # the whole history, flattened (as the U-Net's FiLM input), so that a linear map sees its differences
     readout: str = "last"  # transformer: the last token (the authors') or "flat" (all tokens) -> ProDMP parameters
     precond: str = "trajectory"  # trajectory: c_skip 0, c_out 1 (the authors'); edm: EDM's around fit(x) (see above)
     loss_weighting: str = "none"  # none: MSE of D (the authors'); edm: lambda = 1 / c_out^2 (with precond edm)
@@ -74,6 +76,8 @@ class MPDConfig(PolicyConfig):
         super().__post_init__()
         if self.backbone not in BACKBONES:
             raise ValueError(f"backbone must be one of {BACKBONES}, got {self.backbone!r}")
+        if self.obs_tokens not in ("steps", "flat"):
+            raise ValueError(f"obs_tokens must be 'steps' or 'flat', got {self.obs_tokens!r}")
         if self.readout not in ("last", "flat"):
             raise ValueError(f"readout must be 'last' or 'flat', got {self.readout!r}")
         if self.precond not in PRECONDS:
@@ -101,14 +105,16 @@ class MPDPolicy(Policy):
         )
         self.diffusion = ScoreDiffusion(c.diffusion, PRECONDS[c.precond], c.loss_weighting)
         self.encoder = make_encoder("tokens", c.obs_dim, c.t_obs, c.images)
-        cond_dim = self.encoder.out_dim + (2 * c.action_dim if c.condition_on_init else 0)
+        tokens, cond_dim = (c.t_obs, self.encoder.out_dim) if c.obs_tokens == "steps" else \
+            (1, c.t_obs * self.encoder.out_dim)
+        cond_dim += 2 * c.action_dim if c.condition_on_init else 0
         if c.backbone == "mlp":
-            self.net: CausalTransformer | FiLMMLP | UNetReadout = FiLMMLP(c.mlp, c.action_dim, cond_dim, c.t_obs,
+            self.net: CausalTransformer | FiLMMLP | UNetReadout = FiLMMLP(c.mlp, c.action_dim, cond_dim, tokens,
                                                                           c.t_pred, self.prodmp.num_params)
         elif c.backbone == "unet":
-            self.net = UNetReadout(c.unet, c.action_dim, cond_dim, c.t_obs, c.t_pred, self.prodmp.num_params)
+            self.net = UNetReadout(c.unet, c.action_dim, cond_dim, tokens, c.t_pred, self.prodmp.num_params)
         else:
-            self.net = CausalTransformer(c.net, c.action_dim, cond_dim, c.t_obs, c.t_pred, self.prodmp.num_params,
+            self.net = CausalTransformer(c.net, c.action_dim, cond_dim, tokens, c.t_pred, self.prodmp.num_params,
                                          readout=c.readout)
 
     def denoise(self, x: Tensor, sigma: Tensor, state: Tensor, init_pos: Tensor, init_vel: Tensor,
@@ -134,13 +140,15 @@ class MPDPolicy(Policy):
         return params
 
     def _state(self, state: Tensor, init_pos: Tensor, init_vel: Tensor) -> Tensor:
-        """The network's condition tokens (B, t_obs, O'): the encoded observations, with condition_on_init also
-        the ProDMP's start (init_pos, init_vel init_vel_steps dt) on every token."""
+        """The network's condition tokens: the encoded observations (B, t_obs, O'), or with obs_tokens "flat" one
+        token of them all (B, 1, t_obs O'); with condition_on_init also the ProDMP's start (init_pos,
+        init_vel init_vel_steps dt) on every token."""
         c = self.config
+        tokens = state if c.obs_tokens == "steps" else state.flatten(1)[:, None]
         if not c.condition_on_init:
-            return state
+            return tokens
         start = torch.cat([init_pos, init_vel * (c.init_vel_steps * c.dt)], dim=-1)
-        return torch.cat([state, start[:, None].expand(-1, state.shape[1], -1)], dim=-1)
+        return torch.cat([tokens, start[:, None].expand(-1, tokens.shape[1], -1)], dim=-1)
 
     def _loss(self, batch: dict[str, Tensor], state: Tensor, generator: torch.Generator | None) -> Tensor:
         target = batch["action"][:, -self.config.t_pred:]  # a_t .. a_{t + t_pred - 1}
