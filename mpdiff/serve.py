@@ -3,9 +3,12 @@
 Each client (a robot's control loop) gets its own `mpdiff.deploy.Controller` with a planning thread. Requests and
 replies are msgpack maps; every reply has "ok" (and "error" when false):
 
-    {"op": "start", "pos": [D floats]}           -> {"ok", "action_dim", "obs": {key: width}, "rate_hz", "dt", "t",
-                                                     "prodmp", "offset", "scale", "ensemble_m"}
+    {"op": "start", "pos": [D floats]}           -> {"ok", "action_dim", "obs": {key: width}, "cameras": [key, ...],
+                                                     "rate_hz", "dt", "t", "prodmp", "offset", "scale", "ensemble_m"}
     {"op": "observe", "obs": {key: [floats]}}    -> {"ok"}          once per control step, the task's keys
+    {"op": "observe", "obs": {...}, "frames": {camera: {"shape": [H, W, 3], "data": bytes}}}
+                                                 -> {"ok"}          a camera policy's step: its frames, uint8 RGB, any
+                                                                    size (resized as in training), row-major bytes
     {"op": "setpoint"}                           -> {"ok", "pos": [D], "vel": [D], "t"}
     {"op": "plans", "after": n}                  -> {"ok", "plans": [plan, ...], "t"}   the plans numbered above n
     {"op": "stats"}                              -> {"ok", "misses", "joins", "latency_ms"}
@@ -20,9 +23,9 @@ or {"seq", "t0", "late", "kind": "linear", "dt", "knots": [(K + 1) D]} (a baseli
 position at t0, row-major).
 
 A malformed request (not msgpack, not a map, unknown op, missing or extra keys, wrong widths, non-numbers, NaN,
-over `max_bytes`) gets {"ok": false, "error": "..."} and a line in the log; the server never stops for it, and one
-ROUTER socket serves the clients in turn, so none blocks another. Loopback only unless --host says otherwise.
-Needs the `serve` extra (pyzmq, msgpack).
+frames whose bytes do not match their shape, over `max_bytes`) gets {"ok": false, "error": "..."} and a line in
+the log; the server never stops for it, and one ROUTER socket serves the clients in turn, so none blocks another.
+Loopback only unless --host says otherwise. Needs the `serve` extra (pyzmq, msgpack).
 """
 
 from __future__ import annotations
@@ -38,7 +41,9 @@ from mpdiff.agent import Agent
 from mpdiff.errors import InputError
 
 log = logging.getLogger("mpdiff.serve")
-MAX_BYTES = 1 << 20  # the largest request accepted (1 MiB): a camera frame of 256 x 256 x 3 is 196 KiB
+MAX_BYTES = 1 << 22  # the largest request accepted (4 MiB): a camera frame of 256 x 256 x 3 is 192 KiB, of
+# 640 x 480 x 3 900 KiB
+MAX_SIDE = 4096  # pixels: the largest frame height or width accepted
 
 
 def _modules():  # noqa: ANN202
@@ -66,17 +71,39 @@ def _floats(value: Any, width: int, what: str) -> np.ndarray:
     return array
 
 
+def _frame(value: Any, what: str) -> np.ndarray:
+    """{"shape": [H, W, 3], "data": H W 3 bytes} -> a uint8 (H, W, 3) frame."""
+    if not isinstance(value, dict) or set(value) != {"shape", "data"}:
+        raise BadRequest(f'{what}: expected a map {{"shape": [H, W, 3], "data": bytes}}')
+    shape, data = value["shape"], value["data"]
+    if (not isinstance(shape, (list, tuple)) or len(shape) != 3 or shape[2] != 3
+            or not all(isinstance(n, int) and not isinstance(n, bool) and 0 < n <= MAX_SIDE for n in shape)):
+        raise BadRequest(f"{what}: shape must be [H, W, 3] with 0 < H, W <= {MAX_SIDE}, got {shape!r}")
+    if not isinstance(data, bytes):
+        raise BadRequest(f"{what}: data must be bytes (msgpack bin), got {type(data).__name__}")
+    if len(data) != shape[0] * shape[1] * 3:
+        raise BadRequest(f"{what}: {len(data)} bytes for a frame of shape {shape} ({shape[0] * shape[1] * 3})")
+    return np.frombuffer(data, np.uint8).reshape(shape)
+
+
+def frame_message(frame) -> dict:  # noqa: ANN001
+    """A uint8 (H, W, 3) frame as an "observe" request carries it."""
+    frame = np.ascontiguousarray(frame)
+    if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+        raise ValueError(f"a frame must be uint8 (H, W, 3), got {frame.dtype} {frame.shape}")
+    return {"shape": list(frame.shape), "data": frame.tobytes()}
+
+
 class Server:
     """The request loop of `mpdiff serve`; `serve_forever` until `close`."""
 
     def __init__(self, agent: Agent, address: str, *, rate_hz: float = 1000.0, max_bytes: int = MAX_BYTES,
                  ensemble_m: float | None = None) -> None:
-        if agent.spec.image_keys:
-            raise InputError("mpdiff serve: camera policies are not served yet (frames over the socket)")
         zmq, self.msgpack = _modules()
         self.agent, self.rate_hz, self.max_bytes, self.ensemble_m = agent, rate_hz, max_bytes, ensemble_m
         self.obs_widths = {k: int(agent.normalizer.offset[k].size) for k in agent.spec.stored_keys
                            if k != agent.spec.action_key}
+        self.cameras = tuple(agent.spec.image_keys)
         self.action_dim = int(agent.normalizer.offset[agent.spec.action_key].size)
         self.context = zmq.Context()
         self.socket = self.context.socket(zmq.ROUTER)
@@ -108,8 +135,8 @@ class Server:
         from mpdiff.deploy import Controller
 
         op = request["op"]
-        allowed = {"start": {"op", "pos"}, "observe": {"op", "obs"}, "setpoint": {"op"}, "plans": {"op", "after"},
-                   "stats": {"op"}, "stop": {"op"}}
+        allowed = {"start": {"op", "pos"}, "observe": {"op", "obs", "frames"} if self.cameras else {"op", "obs"},
+                   "setpoint": {"op"}, "plans": {"op", "after"}, "stats": {"op"}, "stop": {"op"}}
         if op not in allowed:
             raise BadRequest(f"unknown op {op!r}; one of {', '.join(allowed)}")
         if set(request) != allowed[op]:
@@ -121,7 +148,8 @@ class Server:
             self.controllers[client] = ctrl
             key, policy = self.agent.spec.action_key, self.agent.policy
             prodmp = policy.prodmp.settings if hasattr(policy, "prodmp") else None
-            return {"ok": True, "action_dim": self.action_dim, "obs": self.obs_widths, "rate_hz": self.rate_hz,
+            return {"ok": True, "action_dim": self.action_dim, "obs": self.obs_widths, "cameras": list(self.cameras),
+                    "rate_hz": self.rate_hz,
                     "dt": policy.config.dt, "t": ctrl.clock(), "prodmp": prodmp, "ensemble_m": self.ensemble_m,
                     "offset": self.agent.normalizer.offset[key].tolist(),
                     "scale": self.agent.normalizer.scale[key].tolist()}
@@ -133,7 +161,14 @@ class Server:
             if not isinstance(obs, dict) or set(obs) != set(self.obs_widths):
                 got = sorted(obs) if isinstance(obs, dict) else type(obs).__name__
                 raise BadRequest(f"observe: obs must hold the keys {sorted(self.obs_widths)}, got {got}")
-            ctrl.observe({k: _floats(v, self.obs_widths[k], f"obs[{k!r}]") for k, v in obs.items()})
+            row = {k: _floats(v, self.obs_widths[k], f"obs[{k!r}]") for k, v in obs.items()}
+            if self.cameras:
+                frames = request["frames"]
+                if not isinstance(frames, dict) or set(frames) != set(self.cameras):
+                    got = sorted(frames) if isinstance(frames, dict) else type(frames).__name__
+                    raise BadRequest(f"observe: frames must hold the cameras {sorted(self.cameras)}, got {got}")
+                row.update({k: _frame(v, f"frames[{k!r}]") for k, v in frames.items()})
+            ctrl.observe(row)
             if ctrl._thread is None:  # plan once there is a history
                 ctrl.start()
             return {"ok": True}
@@ -219,6 +254,14 @@ def plan_from_message(message: dict, prodmp, offset: np.ndarray, scale: np.ndarr
     return plan
 
 
+def observe_message(obs: dict, frames: dict | None = None) -> dict:
+    """The "observe" request of one control step."""
+    message = {"op": "observe", "obs": {k: [float(v) for v in np.ravel(x)] for k, x in obs.items()}}
+    if frames is not None:
+        message["frames"] = {k: frame_message(f) for k, f in frames.items()}
+    return message
+
+
 class Client:
     """A control loop's side of `mpdiff serve`: start(pos), observe(obs), setpoint() -> (pos, vel), stats().
     Raises RuntimeError with the server's message for an error reply; keeps every round-trip time (s)."""
@@ -248,8 +291,10 @@ class Client:
     def start(self, pos) -> dict:  # noqa: ANN001
         return self._ok({"op": "start", "pos": [float(v) for v in np.ravel(pos)]})
 
-    def observe(self, obs: dict) -> None:
-        self._ok({"op": "observe", "obs": {k: [float(v) for v in np.ravel(x)] for k, x in obs.items()}})
+    def observe(self, obs: dict, frames: dict | None = None) -> None:
+        """One control step's observation (the task's keys) and, for a camera policy, its frames {camera: uint8
+        (H, W, 3)}."""
+        self._ok(observe_message(obs, frames))
 
     def setpoint(self) -> tuple[np.ndarray, np.ndarray]:
         reply = self._ok({"op": "setpoint"})
@@ -350,9 +395,10 @@ class PlanClient:
         self.offset = min(trips)[1]
         return reply
 
-    def observe(self, obs: dict) -> None:
-        """Send one control step's observation (the task's keys) without waiting for the reply."""
-        self._send({"op": "observe", "obs": {k: [float(v) for v in np.ravel(x)] for k, x in obs.items()}})
+    def observe(self, obs: dict, frames: dict | None = None) -> None:
+        """Send one control step's observation (the task's keys; a camera policy's frames {camera: uint8 (H, W,
+        3)}) without waiting for the reply."""
+        self._send(observe_message(obs, frames))
 
     def pump(self) -> None:
         """Handle the replies that have come; ask for new plans if none is asked for and poll_s has passed."""

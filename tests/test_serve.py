@@ -7,8 +7,13 @@ import time
 import msgpack
 import numpy as np
 import pytest
+import torch
 from test_deploy import OFFSET, SCALE, agent
 
+import mpdiff
+from mpdiff.agent import Agent
+from mpdiff.data.normalize import Normalizer
+from mpdiff.data.spec import DatasetSpec
 from mpdiff.deploy import Client, PlanClient, Server
 
 
@@ -104,7 +109,7 @@ BAD = [
     msgpack.packb({"op": "observe", "obs": [0.0, 0.0]}),  # obs not a map
     msgpack.packb({"op": "observe", "obs": {"velocity": [0.0, 0.0]}}),  # wrong key
     msgpack.packb({"op": "observe", "obs": {"pos": [0.0, float("inf")]}}),  # inf
-    b"\x00" * (2 << 20),  # oversized
+    b"\x00" * (5 << 20),  # oversized
     msgpack.packb({"op": "plans"}),  # missing after
     msgpack.packb({"op": "plans", "after": -1.5}),  # not a plan number
 ]
@@ -139,3 +144,43 @@ def test_a_plan_client_raises_when_the_server_stops_answering() -> None:
             time.sleep(0.001)
     assert time.monotonic() - start < 2
     client.close()  # its stop request times out too; the socket is closed all the same
+
+
+def camera_agent() -> Agent:
+    torch.manual_seed(0)
+    images = {"keys": ("rgb",), "resize": (36, 36), "crop": (32, 32), "features": 8, "width": 16}
+    policy = mpdiff.make_policy("mpd", obs_dim=2, action_dim=2, preset="tiny", overrides={"t_act": 6, "images": images})
+    norm = Normalizer("minmax", {"pos": np.zeros(2), "action": OFFSET}, {"pos": np.ones(2), "action": SCALE})
+    return Agent(policy, norm, DatasetSpec(dt=0.1, obs_keys=("pos",), image_keys=("rgb",)))
+
+
+def test_a_camera_policy_is_served_with_its_frames_and_bad_frames_get_error_replies() -> None:
+    srv = Server(camera_agent(), "tcp://127.0.0.1:*")
+    thread = threading.Thread(target=srv.serve_forever, kwargs={"poll_ms": 20}, daemon=True)
+    thread.start()
+    client = Client(srv.address)
+    assert client.start(OFFSET)["cameras"] == ["rgb"]
+    rng = np.random.default_rng(0)
+    start = time.monotonic()
+    while joined(srv) < 2 and time.monotonic() - start < 30:  # frames at any size: resized as in training
+        client.observe({"pos": rng.normal(size=2)}, {"rgb": rng.integers(0, 256, (48, 40, 3), dtype=np.uint8)})
+        pos, vel = client.setpoint()
+        assert np.isfinite(pos).all() and np.isfinite(vel).all()
+        time.sleep(0.1)
+    assert joined(srv) >= 2  # the planner took the frames and planned
+    frame = {"shape": [4, 4, 3], "data": bytes(48)}
+    bad = [{"op": "observe", "obs": {"pos": [0.0, 0.0]}},  # no frames
+           {"op": "observe", "obs": {"pos": [0.0, 0.0]}, "frames": {"depth": frame}},  # another camera
+           {"op": "observe", "obs": {"pos": [0.0, 0.0]}, "frames": {"rgb": {"shape": [4, 4, 3], "data": bytes(47)}}},
+           {"op": "observe", "obs": {"pos": [0.0, 0.0]}, "frames": {"rgb": {"shape": [4, 4], "data": bytes(16)}}},
+           {"op": "observe", "obs": {"pos": [0.0, 0.0]}, "frames": {"rgb": {"shape": [4, 4, 3], "data": [0] * 48}}},
+           {"op": "observe", "obs": {"pos": [0.0, 0.0]}, "frames": {"rgb": {"shape": [0, 4, 3], "data": b""}}},
+           {"op": "observe", "obs": {"pos": [0.0, 0.0]}, "frames": {"rgb": bytes(48)}}]
+    for request in bad:
+        reply = client.request(msgpack.packb(request))
+        assert reply["ok"] is False and "frames" in reply["error"], (request, reply)
+    client.observe({"pos": np.zeros(2)}, {"rgb": np.zeros((4, 4, 3), np.uint8)})  # still served
+    assert srv.errors == len(bad)
+    client.close()
+    srv.close()
+    thread.join(timeout=5)
