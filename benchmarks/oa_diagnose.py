@@ -15,6 +15,12 @@
    chunks each; the share whose commanded points come within r + EEF_RADIUS of an obstacle's centre. The humans'
    own next 12 actions never do. A policy re-plans about five times an episode, so this share must be a few
    per cent for a high success rate; a policy that averages two ways around an obstacle goes through it.
+5. What the turn follows: from every 6th state of every demonstration at the first and second rows (y in
+   [-0.13, 0.11] m), 8 sampled chunks each, the share whose lateral displacement has the sign of the humans' next
+   12 steps and the correlation with them, with the recorded history, without the observed motion (the observed
+   positions held at the current one), without the commanded motion (the previous actions held at the last one:
+   init_vel 0) and without both. A policy that reads the tool's motion keeps its agreement without the commanded
+   motion; one that follows its own last plan loses it.
 """
 
 from __future__ import annotations
@@ -102,6 +108,30 @@ def collisions(agent: mpdiff.Agent, demos: list[Demo], draws: int = DRAWS) -> tu
     return float(chunk_hits(chunks).mean()), float(chunk_hits(np.stack(human)).mean()), len(histories)
 
 
+def turn_inputs(agent: mpdiff.Agent, demos: list[Demo], draws: int = DRAWS) -> dict[str, tuple[float, float]]:
+    """{variant: (same-side share, correlation)} of probe 5."""
+    rows, base, human = agent.t_obs + 1, [], []
+    for demo in demos:
+        a, p = (demo.arrays[k].astype(np.float64) for k in ("action", "agent_pos"))
+        for now in range(rows, len(a) - 12, 6):
+            if -0.13 <= p[now, 1] < 0.11:
+                base.append((p[now - rows + 1:now + 1], a[now - rows + 1:now + 1]))
+                human.append(a[now + 11, 0] - p[now, 0])
+    human_draws = np.tile(human, draws)
+    out = {}
+    for variant, hold_obs, hold_act in (("recorded", False, False), ("no observed motion", True, False),
+                                        ("no commanded motion", False, True), ("neither", True, True)):
+        histories = [{"agent_pos": np.repeat(p[-1:], rows, 0) if hold_obs else p,
+                      "action": np.repeat(a[-2:-1], rows, 0) if hold_act else a} for p, a in base]
+        generator = torch.Generator().manual_seed(0)
+        lateral = np.concatenate([agent.act_batch(histories[i:i + 256], generator=generator)[:, -1, 0]
+                                  - np.array([h["agent_pos"][-1, 0] for h in histories[i:i + 256]])
+                                  for _ in range(draws) for i in range(0, len(histories), 256)])
+        out[variant] = (float(np.mean(np.sign(lateral) == np.sign(human_draws))),
+                        float(np.corrcoef(lateral, human_draws)[0, 1]))
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+", type=Path)
@@ -125,6 +155,9 @@ def main() -> None:
         share, human_share, states = collisions(agent, demos)
         print(f"  sampled chunks that would collide: {share:.1%} (humans' {human_share:.1%}; "
               f"{states} states x {DRAWS})")
+        turns = turn_inputs(agent, demos)
+        print("  at rows 1-2, same side as the humans / correlation: "
+              + ", ".join(f"{k} {same:.2f} / {corr:.2f}" for k, (same, corr) in turns.items()))
 
 
 if __name__ == "__main__":
