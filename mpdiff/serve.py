@@ -7,8 +7,9 @@ replies are msgpack maps; every reply has "ok" (and "error" when false):
                                                      "rate_hz", "dt", "t", "prodmp", "offset", "scale", "ensemble_m"}
     {"op": "observe", "obs": {key: [floats]}}    -> {"ok"}          once per control step, the task's keys
     {"op": "observe", "obs": {...}, "frames": {camera: {"shape": [H, W, 3], "data": bytes}}}
-                                                 -> {"ok"}          a camera policy's step: its frames, uint8 RGB, any
-                                                                    size (resized as in training), row-major bytes
+                                                 -> {"ok"}          a camera policy's step: its frames, uint8 RGB,
+                                                                    row-major bytes, any size (resized as in
+                                                                    training) but the same for a client's session
     {"op": "setpoint"}                           -> {"ok", "pos": [D], "vel": [D], "t"}
     {"op": "plans", "after": n}                  -> {"ok", "plans": [plan, ...], "t"}   the plans numbered above n
     {"op": "stats"}                              -> {"ok", "misses", "joins", "latency_ms"}
@@ -111,6 +112,7 @@ class Server:
         self.socket.bind(address)
         self.address = self.socket.getsockopt_string(zmq.LAST_ENDPOINT)
         self.controllers: dict[bytes, Any] = {}
+        self.frame_shapes: dict[bytes, dict[str, tuple[int, ...]]] = {}  # per client: each camera's frame shape
         self._running, self.errors = True, 0
         self._serving = threading.Event()
 
@@ -168,6 +170,11 @@ class Server:
                     got = sorted(frames) if isinstance(frames, dict) else type(frames).__name__
                     raise BadRequest(f"observe: frames must hold the cameras {sorted(self.cameras)}, got {got}")
                 row.update({k: _frame(v, f"frames[{k!r}]") for k, v in frames.items()})
+                shapes = self.frame_shapes.setdefault(client, {k: row[k].shape for k in self.cameras})
+                for k in self.cameras:  # the planner stacks a camera's frames over its history
+                    if row[k].shape != shapes[k]:
+                        raise BadRequest(f"frames[{k!r}]: shape {list(row[k].shape)}, but this client's earlier "
+                                         f"frames were {list(shapes[k])}")
             ctrl.observe(row)
             if ctrl._thread is None:  # plan once there is a history
                 ctrl.start()
@@ -187,6 +194,7 @@ class Server:
         return {"ok": True}
 
     def _stop(self, client: bytes) -> None:
+        self.frame_shapes.pop(client, None)
         ctrl = self.controllers.pop(client, None)
         if ctrl is not None:
             ctrl.stop()

@@ -175,11 +175,13 @@ def test_a_camera_policy_is_served_with_its_frames_and_bad_frames_get_error_repl
            {"op": "observe", "obs": {"pos": [0.0, 0.0]}, "frames": {"rgb": {"shape": [4, 4], "data": bytes(16)}}},
            {"op": "observe", "obs": {"pos": [0.0, 0.0]}, "frames": {"rgb": {"shape": [4, 4, 3], "data": [0] * 48}}},
            {"op": "observe", "obs": {"pos": [0.0, 0.0]}, "frames": {"rgb": {"shape": [0, 4, 3], "data": b""}}},
-           {"op": "observe", "obs": {"pos": [0.0, 0.0]}, "frames": {"rgb": bytes(48)}}]
+           {"op": "observe", "obs": {"pos": [0.0, 0.0]}, "frames": {"rgb": bytes(48)}},
+           {"op": "observe", "obs": {"pos": [0.0, 0.0]}, "frames": {"rgb": frame}}]  # not the earlier frames' size
     for request in bad:
         reply = client.request(msgpack.packb(request))
         assert reply["ok"] is False and "frames" in reply["error"], (request, reply)
-    client.observe({"pos": np.zeros(2)}, {"rgb": np.zeros((4, 4, 3), np.uint8)})  # still served
+    client.observe({"pos": np.zeros(2)}, {"rgb": np.zeros((48, 40, 3), np.uint8)})  # still served
+    assert np.isfinite(client.setpoint()[0]).all()
     assert srv.errors == len(bad)
     client.close()
     srv.close()
