@@ -28,7 +28,7 @@ from mpdiff.deploy import Controller
 def stream(run: str, data: str, demos: int, rate: float, ensemble_m: float | None = None) -> dict:
     agent = mpdiff.load(run, checkpoint="last")
     c, key = agent.policy.config, agent.spec.action_key
-    scale = agent.normalizer.scale[key].astype(np.float64)
+    offset, scale = (getattr(agent.normalizer, name)[key].astype(np.float64) for name in ("offset", "scale"))
     out = {"joins": 0, "misses": 0, "pos_jump": 0.0, "vel_jump": 0.0, "jerk_join": [], "jerk_else": [],
            "plan_ms": [], "first": None}
     for demo in load_demos(data, agent.spec.stored_keys, agent.spec.image_keys, demos):
@@ -55,7 +55,7 @@ def stream(run: str, data: str, demos: int, rate: float, ensemble_m: float | Non
                               if name != key}, t)
                 if (k // per_step) % c.t_act == 0:
                     ctrl.replan()
-            positions.append(ctrl.setpoint(t)[0] / scale)
+            positions.append((ctrl.setpoint(t)[0] - offset) / scale)
         x = np.array(positions)
         if out["first"] is None:  # the first demonstration's stream, for the plot
             out["first"] = (x, [j.t for j in ctrl.joins])
