@@ -105,9 +105,8 @@ class MPDPolicy(Policy):
         )
         self.diffusion = ScoreDiffusion(c.diffusion, PRECONDS[c.precond], c.loss_weighting)
         self.encoder = make_encoder("tokens", c.obs_dim, c.t_obs, c.images)
-        tokens, cond_dim = (c.t_obs, self.encoder.out_dim) if c.obs_tokens == "steps" else \
-            (1, c.t_obs * self.encoder.out_dim)
-        cond_dim += 2 * c.action_dim if c.condition_on_init else 0
+        tokens = c.t_obs if c.obs_tokens == "steps" else 1  # condition tokens, each of cond_dim features
+        cond_dim = self.encoder.out_dim * (c.t_obs // tokens) + (2 * c.action_dim if c.condition_on_init else 0)
         if c.backbone == "mlp":
             self.net: CausalTransformer | FiLMMLP | UNetReadout = FiLMMLP(c.mlp, c.action_dim, cond_dim, tokens,
                                                                           c.t_pred, self.prodmp.num_params)

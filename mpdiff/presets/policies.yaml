@@ -4,15 +4,16 @@
 # cpu: a model for 2-core machines. The transformer has 4 layers of width 128 (MPD about 1.3 M parameters
 #      against 7.4 M, see README) and the U-Net levels of 64/128/256 channels; with batch 64 a
 #      task x policy x seed run fits in well under an hour on 2 cores.
-#      - MPD: dropout 0.1; lr 5e-4 after 500 warm-up steps; ProDMP basis columns scaled to peak 1
-#        (auto_scale_basis: the raw weight columns peak near 0.01, so the head would otherwise output weights
-#        in the hundreds).
+#      - MPD: dropout 0.1 (at this size the paper's 0.3 mostly slows learning); lr 5e-4 after 500 warm-up
+#        steps; ProDMP basis columns scaled to peak 1 (auto_scale_basis: the raw weight columns peak near 0.01,
+#        so the head would otherwise output weights in the hundreds).
 #      - BESO and DP-T: bidirectional attention over the action tokens (`net.causal: false`; every action token
 #        is read out, and causally the executed first tokens could not see the later ones), lr 5e-4 after 500
 #        warm-up steps, and a LayerNorm on the cross-attention memory (`net.memory_norm`: with the N(0, 0.02)
 #        init the few observation features reach it at the 1e-3 scale). BESO without dropout, regressing on the
 #        EDM target (`loss_weighting: edm`, the original BESO's) with its noise levels (ln sigma centred on
-#        ln sigma_data = ln 0.5, sigma_max 1); DP-T with dropout 0.1.
+#        ln sigma_data = ln 0.5, sigma_max 1); DP-T with dropout 0.1, which measured better than
+#        none on BTM.
 #      - The authors' variants are one option away: `--net.causal=true`, `--net.memory_norm=false`,
 #        `--loss_weighting=none`, `--optim.lr=1e-4`. Why each choice, with its measurements:
 #        docs/experiments/learning.md.
