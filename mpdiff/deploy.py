@@ -217,11 +217,15 @@ class Controller:
 
     def observe(self, obs: dict[str, np.ndarray], t: float | None = None) -> None:
         """Record the observation of the control step at time t (default: now); the previous step's commanded
-        action is the setpoint at t."""
+        action is the setpoint at t. Raises ValueError for a camera frame of another size than the earlier ones."""
         t = self.clock() if t is None else t
         pos, _ = self.setpoint(t)
         key = self.agent.spec.action_key
         with self.lock:
+            for camera in self.agent.spec.image_keys:  # the planner stacks a camera's frames over the history
+                if self.rows and np.shape(obs[camera]) != self.rows[-1][camera].shape:
+                    raise ValueError(f"{camera}: a frame of shape {list(np.shape(obs[camera]))}, but the earlier "
+                                     f"frames were {list(self.rows[-1][camera].shape)}")
             if self.rows:
                 self.rows[-1][key] = pos
             self.rows.append({**{k: np.asarray(v) for k, v in obs.items()}, key: np.full_like(pos, np.nan)})

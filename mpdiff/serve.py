@@ -112,7 +112,6 @@ class Server:
         self.socket.bind(address)
         self.address = self.socket.getsockopt_string(zmq.LAST_ENDPOINT)
         self.controllers: dict[bytes, Any] = {}
-        self.frame_shapes: dict[bytes, dict[str, tuple[int, ...]]] = {}  # per client: each camera's frame shape
         self._running, self.errors = True, 0
         self._serving = threading.Event()
 
@@ -170,12 +169,10 @@ class Server:
                     got = sorted(frames) if isinstance(frames, dict) else type(frames).__name__
                     raise BadRequest(f"observe: frames must hold the cameras {sorted(self.cameras)}, got {got}")
                 row.update({k: _frame(v, f"frames[{k!r}]") for k, v in frames.items()})
-                shapes = self.frame_shapes.setdefault(client, {k: row[k].shape for k in self.cameras})
-                for k in self.cameras:  # the planner stacks a camera's frames over its history
-                    if row[k].shape != shapes[k]:
-                        raise BadRequest(f"frames[{k!r}]: shape {list(row[k].shape)}, but this client's earlier "
-                                         f"frames were {list(shapes[k])}")
-            ctrl.observe(row)
+            try:
+                ctrl.observe(row)
+            except ValueError as e:  # a camera's frames changed size within the session
+                raise BadRequest(f"frames: {e}") from e
             if ctrl._thread is None:  # plan once there is a history
                 ctrl.start()
             return {"ok": True}
@@ -194,7 +191,6 @@ class Server:
         return {"ok": True}
 
     def _stop(self, client: bytes) -> None:
-        self.frame_shapes.pop(client, None)
         ctrl = self.controllers.pop(client, None)
         if ctrl is not None:
             ctrl.stop()
