@@ -269,6 +269,10 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
                     help="execute through mpdiff.deploy.Controller on a simulated clock: each plan starts at the"
                          " commanded state where it takes over, after the policy call's real duration; late plans"
                          " are counted (late_plans)")
+    ev.add_argument("--latency", type=float, default=None, metavar="MS",
+                    help="with --controller: let every policy call take MS milliseconds of simulated time instead of"
+                         " its real duration, so that the result does not depend on this machine's speed or load"
+                         " (0: plans take over at once)")
     ev.add_argument("--latency-calls", type=_positive_int, default=200, metavar="N",
                     help="batch-1 agent.act calls timed for the latency figure")
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -638,7 +642,8 @@ def _cmd_eval(args: argparse.Namespace, extra: list[str]) -> int:
         raise InputError(f"unrecognized arguments: {' '.join(extra)}")
     cfg = RolloutConfig(task=args.task, episodes=args.episodes, seed=args.seed, reset_seed=args.reset_seed,
                         workers=args.workers, t_act=args.t_act, control_hz=args.control_hz, videos=args.video,
-                        timeout_s=args.timeout, controller=args.controller)
+                        timeout_s=args.timeout, controller=args.controller,
+                        latency_s=None if args.latency is None else args.latency / 1000)
     result = evaluate(args.run, cfg, args.out, checkpoint=args.checkpoint, device=resolve_device(args.device),
                       progress=not args.no_progress, force=args.force, latency_calls=args.latency_calls)
     print(format_result(result))

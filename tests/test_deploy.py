@@ -128,6 +128,37 @@ def test_a_rollout_through_the_controller_executes_its_stream() -> None:
     assert m["hr_chunk_join_velocity_jump"] < 1e-6 and m["chunk_join_velocity_jump"] < 1e-6
 
 
+@pytest.mark.parametrize("latency", [0.0, 0.2])
+def test_a_rollout_through_the_controller_with_a_simulated_latency_switches_that_much_later(latency: float,
+                                                                                          monkeypatch) -> None:  # noqa: ANN001
+    """`mpdiff eval --controller --latency MS`: every plan takes the given time on the simulated clock, whatever
+    the machine, so none is late and each takes over that long after the time it was planned at (0: at once)."""
+    from envfactories import short_env
+
+    import mpdiff.deploy
+    from mpdiff.eval.rollout import RolloutConfig, rollout
+
+    starts = []  # (planned at, took over at) per plan
+
+    class Recording(mpdiff.deploy.Controller):
+        def replan(self, now: float | None = None, latency_s: float | None = None) -> None:
+            super().replan(now, latency_s)
+            starts.append((now, self.recent[-1].t0))
+
+    monkeypatch.setattr(mpdiff.deploy, "Controller", Recording)
+    a = agent("mpd")
+    a.spec = DatasetSpec(dt=0.1, obs_keys=("left_pd_state",))
+    a.policy = mpdiff.make_policy("mpd", obs_dim=2, action_dim=4, preset="tiny", overrides={"t_act": 3}).eval()
+    a.normalizer = Normalizer("minmax", {"left_pd_state": np.zeros(2), "action": np.zeros(4)},
+                              {"left_pd_state": np.ones(2), "action": np.full(4, 20.0)})
+    cfg = RolloutConfig(task="btm", episodes=1, workers=1, control_hz=50, controller=True, latency_s=latency)
+    (ep,) = rollout(a, cfg, progress=False, make_env=short_env)
+    assert ep.failure is None and ep.late_plans == 0 and len(starts) >= 2
+    assert all(abs(t0 - now - latency) < 1e-9 for now, t0 in starts)
+    with pytest.raises(mpdiff.errors.InputError, match="--latency"):
+        RolloutConfig(task="btm", latency_s=0.2)  # without --controller
+
+
 def test_temporal_ensembling_averages_the_chunks_that_cover_a_time() -> None:
     from mpdiff.deploy import EnsemblePlan, LinearPlan
 

@@ -45,6 +45,7 @@ class RolloutConfig:
     videos: int = 0  # keep up to this many success and as many failure videos (0: render nothing)
     timeout_s: float = 120.0  # a worker silent this long for one chunk is restarted, its episode failed
     controller: bool = False  # execute through mpdiff.deploy.Controller on a simulated clock (see _Loop)
+    latency_s: float | None = None  # with the controller: simulate this inference time (None: each call's real one)
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -55,6 +56,8 @@ class RolloutConfig:
             raise InputError(f"--timeout: must be > 0, got {self.timeout_s}")
         if self.videos < 0:
             raise InputError(f"--video: must be >= 0, got {self.videos}")
+        if self.latency_s is not None and (not self.controller or self.latency_s < 0):
+            raise InputError(f"--latency: needs --controller and must be >= 0, got {self.latency_s * 1000:g} ms")
 
 
 @dataclass
@@ -228,7 +231,8 @@ class _Loop:
             if self.cfg.controller:
                 from mpdiff.deploy import Controller
 
-                slot.controller = Controller(self.agent, start_pos=start, seed=self.cfg.seed + slot.episode.index)
+                slot.controller = Controller(self.agent, start_pos=start, seed=self.cfg.seed + slot.episode.index,
+                                             latency_s=self.cfg.latency_s or 0.0)
                 slot.controller.observe(self._observation(obs, frame), 0.0)
             if self.per_step is not None:
                 slot.episode.stream.append(np.asarray(start, np.float64)[None])
@@ -238,13 +242,14 @@ class _Loop:
 
     def _streamed(self, active: list[_Slot]) -> tuple[np.ndarray, np.ndarray | None]:
         """With the controller: each slot re-plans at its episode's time (the simulated clock runs on by the
-        policy call's real duration), then the next t_act steps' setpoints are read from its stream."""
+        policy call's real duration, or by cfg.latency_s), then the next t_act steps' setpoints are read from its
+        stream."""
         dt, per_step = self.view.dt, self.per_step or 1
         chunks, paths = [], []
         for slot in active:
             ctrl, t = slot.controller, slot.episode.steps * dt
             before = ctrl.misses
-            ctrl.replan(now=t)
+            ctrl.replan(now=t, latency_s=self.cfg.latency_s)
             times = t + dt / per_step * np.arange(1, self.t_act * per_step + 1)
             dense = np.stack([ctrl.setpoint(u)[0] for u in times])
             slot.episode.late_plans += ctrl.misses - before  # counted when a late plan takes over
