@@ -100,6 +100,16 @@ def test_the_planning_thread_never_blocks_the_1khz_stream() -> None:
     assert all(j.pos_jump / SCALE.min() < 1e-6 and j.vel_jump / SCALE.min() < 1e-4 for j in ctrl.joins)
 
 
+def btm_agent() -> Agent:
+    """A tiny MPD agent for BTM's short test episodes: one 2-D observation, 4-D actions, t_act 3."""
+    a = agent("mpd")
+    a.spec = DatasetSpec(dt=0.1, obs_keys=("left_pd_state",))
+    a.policy = mpdiff.make_policy("mpd", obs_dim=2, action_dim=4, preset="tiny", overrides={"t_act": 3}).eval()
+    a.normalizer = Normalizer("minmax", {"left_pd_state": np.zeros(2), "action": np.zeros(4)},
+                              {"left_pd_state": np.ones(2), "action": np.full(4, 20.0)})
+    return a
+
+
 def test_a_rollout_through_the_controller_executes_its_stream() -> None:
     """A rollout through the controller (`mpdiff eval --controller`) on a short BTM episode runs to its end,
     executes the controller's 50 Hz stream, and counts the first plan (no latency known yet) as late. The
@@ -108,11 +118,7 @@ def test_a_rollout_through_the_controller_executes_its_stream() -> None:
 
     from mpdiff.eval.rollout import RolloutConfig, rollout
 
-    a = agent("mpd")
-    a.spec = DatasetSpec(dt=0.1, obs_keys=("left_pd_state",))
-    a.policy = mpdiff.make_policy("mpd", obs_dim=2, action_dim=4, preset="tiny", overrides={"t_act": 3}).eval()
-    a.normalizer = Normalizer("minmax", {"left_pd_state": np.zeros(2), "action": np.zeros(4)},
-                              {"left_pd_state": np.ones(2), "action": np.full(4, 20.0)})
+    a = btm_agent()
     cfg = RolloutConfig(task="btm", episodes=1, workers=1, control_hz=50, controller=True)
     (ep,) = rollout(a, cfg, progress=False, make_env=short_env)
     assert ep.failure is None and ep.late_plans >= 1 and ep.chunks >= 2
@@ -146,11 +152,7 @@ def test_a_rollout_through_the_controller_with_a_simulated_latency_switches_that
             starts.append((now, self.recent[-1].t0))
 
     monkeypatch.setattr(mpdiff.deploy, "Controller", Recording)
-    a = agent("mpd")
-    a.spec = DatasetSpec(dt=0.1, obs_keys=("left_pd_state",))
-    a.policy = mpdiff.make_policy("mpd", obs_dim=2, action_dim=4, preset="tiny", overrides={"t_act": 3}).eval()
-    a.normalizer = Normalizer("minmax", {"left_pd_state": np.zeros(2), "action": np.zeros(4)},
-                              {"left_pd_state": np.ones(2), "action": np.full(4, 20.0)})
+    a = btm_agent()
     cfg = RolloutConfig(task="btm", episodes=1, workers=1, control_hz=50, controller=True, latency_s=latency)
     (ep,) = rollout(a, cfg, progress=False, make_env=short_env)
     assert ep.failure is None and ep.late_plans == 0 and len(starts) >= 2
