@@ -9,6 +9,7 @@ processes with DistributedSampler and rank 0 alone writes.
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import logging
 import math
@@ -527,5 +528,10 @@ class Trainer:
             dist.all_gather(gathered, checksum)
             self.metrics.write({"step": self.step, "kind": "final", "world_size": self.ddp.world,
                                 "replicas_in_sync": all(bool(torch.equal(g, gathered[0])) for g in gathered)})
+            # Drop the DDP wrapper (its reducer holds the gloo group and its pending work) before the group goes,
+            # so that the group is torn down now and not at interpreter exit, where gloo can abort (SIGABRT).
+            dist.barrier()
+            self.model = self.policy
+            gc.collect()
             dist.destroy_process_group()
         return {"step": self.step, "records": self.metrics.records, "best": self.best}
