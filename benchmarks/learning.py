@@ -19,6 +19,7 @@ interval, mode entropy where the task has modes, the chosen checkpoint) and the 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import re
@@ -35,8 +36,11 @@ from mpdiff.tasks import TASKS
 
 def tag(overrides: list[str]) -> str:
     """A folder-safe name for a list of overrides: --net.causal=false -> net.causal=false."""
-    text = "_".join(o.lstrip("-") for o in overrides)
-    return re.sub(r"[^A-Za-z0-9._=,-]+", "", text)[:120]
+    text = re.sub(r"[^A-Za-z0-9._=,-]+", "", "_".join(o.lstrip("-") for o in overrides))
+    if len(text) <= 120:
+        return text
+    # A cut name alone would let two override lists that share a prefix resume each other's runs.
+    return text[:111] + "-" + hashlib.sha1(text.encode()).hexdigest()[:8]
 
 
 def _run(cmd: list[str], log: Path) -> None:
