@@ -332,10 +332,14 @@ def _check_same_settings(grid: Grid, previous: Path) -> None:
     with other settings would be kept as if it were one of this grid's."""
     if not previous.exists():
         return
-    axes = {"name": "", "tasks": (), "policies": (), "seeds": (), "num_demos": ()}
-    old = dataclasses.replace(load_grid(previous), **axes)
-    new = dataclasses.replace(grid, **axes)
+    axes = {"name": "", "tasks": (), "policies": (), "seeds": (), "num_demos": (), "data": {}, "record": {}}
+    before = load_grid(previous)
+    old, new = dataclasses.replace(before, **axes), dataclasses.replace(grid, **axes)
     differ = [f.name for f in dataclasses.fields(Grid) if getattr(old, f.name) != getattr(new, f.name)]
+    # data and record are per task: a task added later brings its own entry; a task in both must keep its entry.
+    shared = set(before.tasks) & set(grid.tasks)
+    differ += [key for key in ("data", "record")
+               if any(getattr(before, key).get(t) != getattr(grid, key).get(t) for t in shared)]
     if differ:
         raise InputError(f"--out: {previous.parent} holds a sweep with other {', '.join(differ)} ({previous}); "
                          "choose another --out")

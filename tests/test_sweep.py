@@ -15,7 +15,8 @@ import pytest
 from paths import OA, needs_oa
 
 from mpdiff.cli import main
-from mpdiff.sweep import expand, load_grid
+from mpdiff.errors import InputError
+from mpdiff.sweep import _check_same_settings, expand, load_grid
 
 GRID = """name: small
 tasks: [oa]
@@ -197,3 +198,16 @@ def test_the_report_of_a_sweep_gives_its_runs_results(reference, tmp_path: Path)
     for link in re.findall(r"href='([^']+)/'", page):  # every number links to an existing run directory
         assert (tmp_path / "report" / link / "sweep.json").exists(), link
     assert (tmp_path / "report" / "latency.csv").exists() and (tmp_path / "report" / "motion_oa.png").exists()
+
+
+def test_a_sweep_folder_takes_more_tasks_but_not_another_tasks_demonstrations(tmp_path: Path) -> None:
+    # the bench adds a task by growing `tasks` and the per-task `data` and `record`; that is the same sweep
+    old = tmp_path / "grid.yaml"
+    old.write_text("name: b\ntasks: [btm]\npolicies: [mpd]\nrecord: {btm: 150}\n")
+    more = tmp_path / "more.yaml"
+    more.write_text(f"name: b\ntasks: [btm, oa]\npolicies: [mpd]\nrecord: {{btm: 150}}\ndata: {{oa: {OA}}}\n")
+    _check_same_settings(load_grid(more), old)
+    other = tmp_path / "other.yaml"
+    other.write_text("name: b\ntasks: [btm]\npolicies: [mpd]\nrecord: {btm: 30}\n")
+    with pytest.raises(InputError, match="other record"):
+        _check_same_settings(load_grid(other), old)
