@@ -27,6 +27,7 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -34,6 +35,7 @@ import torch
 import mpdiff
 from mpdiff.data.demos import load_demos
 from mpdiff.deploy import Controller
+from mpdiff.runtime import machine_info
 
 
 def observations(agent, data: str, demos: int):  # noqa: ANN001, ANN201
@@ -176,6 +178,9 @@ def main() -> None:
         else:
             r = run_loop(run, args.data, args.seconds, args.rate, args.demos, planner, args.warmup)
         r["planner"] = planner
+        r["run"] = str(run)
+        state = Path(run) / "checkpoints" / "last" / "state.json"  # which weights were timed (issue 22's tables)
+        r["training_step"] = json.loads(state.read_text())["step"] if state.exists() else None
         results.append(r)
         run = run if planner else "no planner (baseline)"
         lm, su, pm = r["lateness_ms"], r["setpoint_us"], r["plan_ms"]
@@ -184,7 +189,8 @@ def main() -> None:
               f" plans late; plan {pm[0]:.1f} ms median, {pm[1]:.1f} max", flush=True)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"args": vars(args), "results": results}, f, indent=1)
+            json.dump({"args": vars(args), "machine": machine_info(torch.device("cpu")), "results": results}, f,
+                      indent=1)
 
 
 if __name__ == "__main__":
