@@ -13,7 +13,8 @@ chose the checkpoint saw those episodes.
 Killed and restarted, it keeps finished evaluations, resumes an interrupted training from its last checkpoint
 and starts what is missing. `--jobs J` runs J seeds side by side, each with one torch thread (OMP_NUM_THREADS=1;
 two 2-thread jobs on 2 cores run many times slower). Prints one line per seed (success with its 95 % Wilson
-interval, mode entropy where the task has modes, the chosen checkpoint) and the pooled rate over all seeds.
+interval, the chosen checkpoint, mode entropy where the task has modes, energy, true jerk and chunk-join velocity
+jump relative to the demonstrations) and the pooled rate over all seeds.
 """
 
 from __future__ import annotations
@@ -87,6 +88,11 @@ def line(seed: int, r: dict) -> str:
     modes = r.get("task_metrics") or {}
     if "mode_entropy" in modes:
         text += f", mode entropy {modes['mode_entropy']:.2f}, {modes.get('distinct_modes')} modes"
+    ratios = r.get("relative_to_demos") or {}
+    names = {"instrument_energy": "energy", "true_jerk": "true jerk", "chunk_join_velocity_jump": "join"}
+    motion = [f"{name} {ratios[key]:.2f}x" for key, name in names.items() if ratios.get(key) is not None]
+    if motion:
+        text += f"; {', '.join(motion)} the demonstrations'"
     return text
 
 
