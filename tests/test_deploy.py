@@ -79,12 +79,12 @@ def test_baseline_joins_are_measured(name: str) -> None:
 def test_the_planning_thread_never_blocks_the_1khz_stream() -> None:
     ctrl = Controller(agent("mpd"), start_pos=OFFSET, replan_every_s=0.3)
     plan = ctrl._plan
-    ctrl._plan = lambda *a: (time.sleep(0.15), plan(*a))[1]  # a slow policy: 150 ms per chunk
+    ctrl._plan = lambda *a: (time.sleep(0.4), plan(*a))[1]  # a slow policy: 400 ms per chunk
     ctrl.observe({"pos": np.zeros(2)})
     ctrl.start()
     try:
         start, k, longest = time.monotonic(), 0, 0.0
-        while time.monotonic() - start < 1.5:
+        while time.monotonic() - start < 1.5 or (len(ctrl.joins) < 3 and time.monotonic() - start < 20):
             t = time.monotonic()
             if k % 100 == 0:
                 ctrl.observe({"pos": np.zeros(2)}, t)
@@ -95,7 +95,9 @@ def test_the_planning_thread_never_blocks_the_1khz_stream() -> None:
             time.sleep(max(0.0, start + k * 1e-3 - time.monotonic()))
     finally:
         ctrl.stop()
-    assert longest < 0.1  # a setpoint never waits for the 150 ms planner
+    # A setpoint never waits for the 400 ms planner; half of it leaves room for a loaded machine's scheduler,
+    # which stalled this loop for up to 0.11 s with four processes on 2 cores.
+    assert longest < 0.2
     assert len(ctrl.joins) >= 3 and ctrl.misses >= 1  # the first plan is late (no latency known yet), counted
     assert all(j.pos_jump / SCALE.min() < 1e-6 and j.vel_jump / SCALE.min() < 1e-4 for j in ctrl.joins)
 

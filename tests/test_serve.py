@@ -38,13 +38,15 @@ def test_a_plan_client_decodes_the_same_stream_as_the_servers_controller(name: s
     client = PlanClient(srv.address, poll_s=0.002)
     client.start(OFFSET)
     assert abs(client.offset) < 0.05  # one clock on loopback
+    handle = srv.handle  # from here the server takes 0.5 s to answer a plan poll: a setpoint must not wait for it
+    srv.handle = lambda c, p: (time.sleep(0.5) if msgpack.unpackb(p).get("op") == "plans" else None, handle(c, p))[1]
     start, k, worst = time.monotonic(), 0, 0.0
     while time.monotonic() - start < 1.5 or (joined(srv) < 2 and time.monotonic() - start < 20):  # slow machines
         if k % 100 == 0:
             client.observe({"pos": np.array([np.sin(k / 1000), 0.0])})
         began = time.perf_counter()
         pos, vel = client.setpoint()
-        worst = max(worst, time.perf_counter() - began) if k > 100 else worst
+        worst = max(worst, time.perf_counter() - began) if time.monotonic() - start > 0.1 else worst  # after a warm-up
         assert pos.shape == (2,) and np.isfinite(vel).all()
         k += 1
         time.sleep(max(0.0, start + k * 1e-3 - time.monotonic()))
@@ -63,7 +65,9 @@ def test_a_plan_client_decodes_the_same_stream_as_the_servers_controller(name: s
     assert len(joins) >= 2 and client.seq >= 2
     if name == "mpd":  # C1 at every join, normalised units, as the in-process controller
         assert all(j.pos_jump / SCALE.min() < 1e-6 and j.vel_jump / SCALE.min() < 1e-4 for j in joins)
-    assert worst < 0.05  # a setpoint never waits for the server (a generous bound for a loaded machine)
+    # A setpoint never waits for the server's 0.5 s; half of it leaves room for a loaded machine's scheduler, which
+    # stalled this loop for up to 0.11 s with four processes on 2 cores.
+    assert worst < 0.25
 
 
 def joined(srv: Server) -> int:
