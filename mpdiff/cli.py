@@ -562,7 +562,7 @@ def _cmd_train(args: argparse.Namespace, extra: list[str]) -> int:
 
 
 def _cmd_demos(args: argparse.Namespace, extra: list[str]) -> int:
-    from mpdiff.envs.record import record_demos
+    from mpdiff.envs.record import MAX_ATTEMPTS, record_demos
 
     if extra:
         raise InputError(f"unrecognized arguments: {' '.join(extra)}")
@@ -571,6 +571,10 @@ def _cmd_demos(args: argparse.Namespace, extra: list[str]) -> int:
     print(f"{summary['demos']} demonstrations -> {args.out} ({summary['failed_attempts']} failed attempts retried,"
           f" expert success rate {summary['success_rate']:.0%}, mean {summary['mean_steps']:.1f} steps, "
           f"strategies {summary['strategies']})")
+    if summary["replaced"]:
+        print(f"replaced indices whose {MAX_ATTEMPTS} attempts all failed (index: replacement): {summary['replaced']}")
+    if summary["missing"]:
+        print(f"{args.out}: the expert gave no demonstration for indices {summary['missing']}", file=sys.stderr)
     return 0 if not summary["missing"] else 1
 
 

@@ -102,3 +102,33 @@ def test_glt_and_ll_demos_train_and_evaluate_through_the_registry(tmp_path, task
     assert 1 <= episode["steps"] <= SHORT and episode["failure"] is None, episode
     assert {"glt": "max_phase", "ll": "max_overlap"}[task] in episode and episode["metrics"], episode
     assert result["metrics"], result  # the paper's motion metrics over the episodes
+
+
+def test_an_index_whose_every_attempt_fails_is_replaced_so_the_folder_holds_num_demos(tmp_path, monkeypatch) -> None:
+    # Reset seeds 2 and 3 and all their retries fail: indices 2 and 3 are replaced by the next unused ones (4, 5;
+    # index 4 fails too, so 5 and 6), and the folder holds the 4 demonstrations asked for.
+    from mpdiff.envs import record
+
+    bad = {2, 3, 4}
+
+    def fake(task: str, seed: int, images: bool = False) -> tuple[dict | None, dict]:
+        ok = seed % record.RETRY_SEED_OFFSET not in bad
+        return ({"action": np.zeros((3, 2))} if ok else None), {"seed": seed, "steps": 3, "success": ok,
+                                                                 "strategy": "s"}
+
+    monkeypatch.setattr(record, "record_episode", fake)
+    summary = record.record_demos("btm", 4, tmp_path / "d", workers=1, progress=False)
+    names = sorted(p.name for p in (tmp_path / "d").iterdir() if p.is_dir())
+    assert names == ["demo_0000", "demo_0001", "demo_0005", "demo_0006"]
+    assert summary["demos"] == 4 and summary["replaced"] == {2: 5, 3: 6} and summary["missing"] == []
+    assert summary["failed_attempts"] == 3 * record.MAX_ATTEMPTS
+
+
+def test_an_expert_that_always_fails_leaves_the_indices_missing(tmp_path, monkeypatch) -> None:
+    from mpdiff.envs import record
+
+    monkeypatch.setattr(record, "record_episode",
+                        lambda task, seed, images=False: (None, {"seed": seed, "steps": 1, "success": False,
+                                                                 "strategy": "s"}))
+    summary = record.record_demos("btm", 2, tmp_path / "d", workers=1, progress=False)
+    assert summary["demos"] == 0 and summary["missing"] == [0, 1] and summary["replaced"] == {}

@@ -100,7 +100,10 @@ def record_demos(task: str, num: int, out: Path, seed: int = 0, workers: int = 1
     """Record `num` successful expert demonstrations of `task` into `out` (which must not hold data yet).
 
     Episode i starts from reset seed seed + i; a failed episode is retried with another seed (up to 5 times)
-    and counted. Returns a summary: successes, failures, strategies, steps."""
+    and counted. An index whose every attempt failed is replaced by the next unused one (num, num + 1, ...), so
+    the folder holds `num` demonstrations whenever the expert can give them. Returns a summary: successes,
+    failures, `replaced` ({failed index: its replacement}), `missing` (indices left without a demonstration),
+    strategies, steps."""
     spec = _expert_task(task)
     if num < 1:
         raise InputError(f"--num: must be >= 1, got {num}")
@@ -108,24 +111,37 @@ def record_demos(task: str, num: int, out: Path, seed: int = 0, workers: int = 1
     if out.exists() and any(out.iterdir()):
         raise InputError(f"--out: {out} is not empty; choose a new folder")
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [(task, i, seed, images) for i in range(num)]
     attempts: list[dict] = []
-    missing = []
+    failed: list[int] = []
+    indices, next_index = list(range(num)), num
     ctx = mp.get_context("spawn")
     bar = tqdm(total=num, desc=f"demos {task}", unit="demo", disable=not progress)
     with ctx.Pool(workers) if workers > 1 else _Serial() as pool:
-        for index, arrays, tries in pool.imap_unordered(_record_with_retries, jobs):
-            attempts += tries
-            if arrays is None:
-                missing.append(index)
-            else:
-                write_demo(out / f"demo_{index:04d}", arrays)
-            bar.update(1)
+        # Rounds: all indices, then replacements for the ones that failed, at most num extra indices in all.
+        while indices:
+            round_failed = []
+            for index, arrays, tries in pool.imap_unordered(_record_with_retries,
+                                                            [(task, i, seed, images) for i in indices]):
+                attempts += tries
+                if arrays is None:
+                    round_failed.append(index)
+                else:
+                    write_demo(out / f"demo_{index:04d}", arrays)
+                    bar.update(1)
+            failed += sorted(round_failed)
+            extra = min(len(round_failed), 2 * num - next_index)
+            indices = list(range(next_index, next_index + extra))
+            next_index += extra
     bar.close()
+    originals = [i for i in failed if i < num]
+    replacements = [i for i in range(num, next_index) if i not in set(failed)]
+    replaced = dict(zip(originals, replacements, strict=False))
+    missing = originals[len(replacements):]
     description = spec.dataset_spec() | ({"image_keys": ["rgb"]} if images else {})  # cameras: `train --obs rgb`
     write_bytes_atomic(out / "dataset.yaml", yaml.safe_dump(description, sort_keys=False).encode())
     ok = [a for a in attempts if a["success"]]
-    summary = {"task": task, "demos": len(ok), "failed_attempts": len(attempts) - len(ok), "missing": missing,
+    summary = {"task": task, "demos": len(ok), "failed_attempts": len(attempts) - len(ok), "replaced": replaced,
+               "missing": missing,
                "success_rate": len(ok) / max(1, len(attempts)),
                "strategies": {s: sum(a["strategy"] == s for a in ok) for s in {a["strategy"] for a in ok}},
                "mean_steps": float(np.mean([a["steps"] for a in ok])) if ok else 0.0}
