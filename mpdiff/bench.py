@@ -1,9 +1,10 @@
 """`mpdiff bench`: the paper's protocol as two sweeps and their report.
 
-    OUT/table.yaml, OUT/table/             Table I: every task and policy on the paper's number of demonstrations
+    OUT/table/                             Table I: every task and policy on the paper's number of demonstrations
                                            (GLT 90, RT 200, BTM 150, LL 135; OA its 74), `seeds` training seeds
-    OUT/data_efficiency.yaml, OUT/data_efficiency/
-                                           BTM and RT at 30, 60, 90, 120, 150 and 200 demonstrations
+    OUT/data_efficiency/                   BTM and RT at 30, 60, 90, 120, 150 and 200 demonstrations
+    OUT/NAME/grid.yaml, OUT/NAME/grids.jsonl
+                                           the union of every command's grid; each command's own grid
     OUT/report/                            `mpdiff report OUT`: Table I, motion metrics, data efficiency, latency
 
 Every run selects its `best` checkpoint by closed-loop success during training (`eval_episodes` episodes every
@@ -108,10 +109,13 @@ def bench(out: str | Path, profile: str = "cpu", *, tasks: list[str] | None = No
     failed = 0
     for name, grid in grids(profile, tasks, policies, seeds, resolve_data(tasks, data or {}),
                             data_efficiency).items():
-        path = out / f"{name}.yaml"
+        path = out / f".{name}-command.yaml"  # this command's grid; OUT/NAME/grid.yaml merges every command's
         write_bytes_atomic(path, yaml.safe_dump(grid, sort_keys=False).encode())
-        records = sweep(path, out / name, backend=backend, address=address, max_parallel=max_parallel,
-                        threads=threads, slurm=slurm, device=device, progress=progress)
+        try:
+            records = sweep(path, out / name, backend=backend, address=address, max_parallel=max_parallel,
+                            threads=threads, slurm=slurm, device=device, progress=progress)
+        finally:
+            path.unlink(missing_ok=True)
         failed += sum("error" in r for r in records)
     if failed:
         print(f"{failed} runs failed (RUN/sweep-error.json); a restart tries them again", flush=True)

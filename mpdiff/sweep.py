@@ -345,6 +345,35 @@ def _check_same_settings(grid: Grid, previous: Path) -> None:
                          "choose another --out")
 
 
+def merge_grids(before: Grid, grid: Grid) -> Grid:
+    """The grid of a folder that ran `before` and then `grid` (same settings, see `_check_same_settings`): each
+    axis the union of both in first-seen order (seeds sorted), data and record merged per task."""
+    def union(a: tuple, b: tuple) -> tuple:
+        return tuple(dict.fromkeys(a + b))
+
+    return dataclasses.replace(grid, name=before.name, tasks=union(before.tasks, grid.tasks),
+                               policies=union(before.policies, grid.policies),
+                               seeds=tuple(sorted(set(before.seeds) | set(grid.seeds))),
+                               num_demos=union(before.num_demos, grid.num_demos),
+                               data=before.data | grid.data, record=before.record | grid.record)
+
+
+def _plain(value: Any) -> Any:
+    """Tuples as lists, recursively, for YAML and JSON."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def grid_yaml(grid: Grid) -> bytes:
+    """A grid file that `load_grid` reads back as `grid`."""
+    import yaml
+
+    return yaml.safe_dump(_plain(dataclasses.asdict(grid)), sort_keys=False).encode()
+
+
 def sweep(grid_path: str | Path, out: str | Path | None = None, *, backend: str = "local", address: str | None = None,
           max_parallel: int | None = None, threads: int | None = None, slurm: dict[str, Any] | None = None,
           device: str = "cpu", progress: bool = True) -> list[dict]:
@@ -365,9 +394,15 @@ def sweep(grid_path: str | Path, out: str | Path | None = None, *, backend: str 
     threads = threads or max(1, cores // max_parallel)
     from mpdiff.io import write_bytes_atomic
 
-    _check_same_settings(grid, out / "grid.yaml")
+    previous = out / "grid.yaml"
+    _check_same_settings(grid, previous)
+    merged = merge_grids(load_grid(previous), grid) if previous.exists() else grid
     out.mkdir(parents=True, exist_ok=True)
-    write_bytes_atomic(out / "grid.yaml", Path(grid_path).read_bytes())  # what the sweep ran, beside its runs
+    # grid.yaml: every axis value that runs here were asked with; grids.jsonl: each command's own grid
+    write_bytes_atomic(previous, Path(grid_path).read_bytes() if merged == grid else grid_yaml(merged))
+    with open(out / "grids.jsonl", "a") as f:
+        f.write(json.dumps({"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": platform.node(),
+                            "grid": _plain(dataclasses.asdict(grid))}) + "\n")
     data = prepare_data(grid, out, workers=min(max_parallel, 2), progress=progress)
     specs = expand(grid, out, data, threads, device)
     todo = [s for s in specs if not (Path(s.run_dir) / "sweep.json").exists()]

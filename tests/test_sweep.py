@@ -16,7 +16,7 @@ from paths import OA, needs_oa
 
 from mpdiff.cli import main
 from mpdiff.errors import InputError
-from mpdiff.sweep import _check_same_settings, expand, load_grid
+from mpdiff.sweep import _check_same_settings, expand, grid_yaml, load_grid, merge_grids
 
 GRID = """name: small
 tasks: [oa]
@@ -211,3 +211,15 @@ def test_a_sweep_folder_takes_more_tasks_but_not_another_tasks_demonstrations(tm
     other.write_text("name: b\ntasks: [btm]\npolicies: [mpd]\nrecord: {btm: 30}\n")
     with pytest.raises(InputError, match="other record"):
         _check_same_settings(load_grid(other), old)
+
+
+def test_a_folder_grown_by_two_commands_keeps_the_union_of_their_grids(tmp_path: Path) -> None:
+    # the bench grows a folder command by command (mpd dp_c --seeds 2, then mpd dp_t --seeds 3): grid.yaml must
+    # name every policy and seed that runs there were asked with, grids.jsonl each command's own grid
+    first = load_grid(write_grid(tmp_path / "a.yaml", policies="[mpd, dp_c]", seeds="[0, 1]"))
+    second = load_grid(write_grid(tmp_path / "b.yaml", policies="[mpd, dp_t]", seeds="[0, 1, 2]"))
+    merged = merge_grids(first, second)
+    assert merged.policies == ("mpd", "dp_c", "dp_t") and merged.seeds == (0, 1, 2)
+    (tmp_path / "m.yaml").write_bytes(grid_yaml(merged))
+    assert load_grid(tmp_path / "m.yaml") == merged
+    assert merge_grids(merged, first) == merged  # an earlier command again changes nothing

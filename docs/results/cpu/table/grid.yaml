@@ -1,10 +1,6 @@
 name: bench-cpu-table
 tasks:
 - btm
-num_demos:
-- null
-data: {}
-record: {}
 policies:
 - mpd
 - beso
@@ -12,13 +8,23 @@ policies:
 - dp_c
 seeds:
 - 0
-preset: cpu
+- 1
+- 2
+num_demos:
+- null
+presets:
+- cpu
 overrides:
   train.eval_every: 1000
   train.eval_episodes: 48
 eval:
   episodes: 100
+  reset_seed: 5000
   checkpoints:
   - best
   - last
+  workers: 1
+  control_hz: null
   latency_calls: 200
+data: {}
+record: {}
