@@ -16,17 +16,17 @@ from mpdiff.sweep import load_grid
 
 
 def fake_run(root: Path, task: str, policy: str, n: int | None, seed: int, results: dict[str, int],
-             episodes: int = 10, latency: float = 10.0) -> None:
+             episodes: int = 10, latency: float = 10.0, cpu: str = "Test CPU") -> None:
     """A complete sweep run with `results` = {checkpoint: successes} and a relative path length of 1 + seed."""
     run = root / task / policy / f"n{'all' if n is None else n}" / f"seed{seed}"
     (run / "eval").mkdir(parents=True)
     record = {"spec": {"task": task, "policy": policy, "num_demos": n, "seed": seed, "run_dir": str(run)},
-              "results": {}, "wall_s": 1800.0, "machine": {"cpu": "Test CPU", "cores": 2, "gpu": None}}
+              "results": {}, "wall_s": 1800.0, "machine": {"cpu": cpu, "cores": 2, "gpu": None}}
     for checkpoint, successes in results.items():
         name = f"eval/sweep-{checkpoint}-5000-{episodes}.json"
         (run / name).write_text(json.dumps({
             "successes": successes, "episodes": episodes, "reset_seed": 5000, "t_act": 6, "control_hz": None,
-            "relative_to_demos": {"path_length": 1.0 + seed}, "machine": {"cpu": "Test CPU", "torch_threads": 1},
+            "relative_to_demos": {"path_length": 1.0 + seed}, "machine": {"cpu": cpu, "torch_threads": 1},
             "latency_ms": {"median_ms": latency + seed, "p95_ms": 2 * latency}}))
         record["results"][checkpoint] = {"file": name}
     (run / "sweep.json").write_text(json.dumps(record))
@@ -77,6 +77,18 @@ def test_a_sweep_report_pools_seeds_ranks_policies_and_plots_data_efficiency(tmp
     assert "8 runs on Test CPU (2 cores, GPU None); 4.0 run-hours" in page
     for png in ("data_efficiency.png", "latency.png", "motion_btm.png", "motion_rt.png"):
         assert (out / png).stat().st_size > 5_000
+
+
+def test_latency_from_two_machines_is_reported_per_machine_not_pooled(tmp_path: Path) -> None:
+    from mpdiff.eval.sweep_report import collect, latency_rows
+
+    fake_run(tmp_path, "btm", "mpd", None, 0, {"last": 5}, latency=10.0, cpu="Slow CPU")
+    fake_run(tmp_path, "btm", "mpd", None, 1, {"last": 5}, latency=4.0, cpu="Fast CPU")  # median 5 ms (+ seed)
+    fake_run(tmp_path, "btm", "mpd", None, 2, {"last": 5}, latency=4.0, cpu="Fast CPU")  # 6 ms
+    lat = {r["machine"].split(",")[0]: r for r in latency_rows(collect(tmp_path))}
+    assert set(lat) == {"Slow CPU", "Fast CPU"}
+    assert (lat["Slow CPU"]["runs"], lat["Slow CPU"]["median_ms"]) == (1, 10.0)
+    assert (lat["Fast CPU"]["runs"], lat["Fast CPU"]["median_ms"]) == (2, 5.5)
 
 
 def test_a_report_of_an_empty_or_broken_sweep_exits_2_naming_the_file(tmp_path: Path, capsys) -> None:

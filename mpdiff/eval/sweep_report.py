@@ -284,24 +284,27 @@ def data_efficiency_figure(curves: dict[str, dict[str, dict[int, Cell]]], path: 
 
 
 def latency_rows(rows: list[Row]) -> list[dict]:
-    """Per task and policy (last checkpoint): the median over runs of the batch-1 median and p95 latency, the chunk
-    rate it allows (1 / median) and the rate the task needs (control rate / executed actions per chunk)."""
+    """Per task, policy and machine (last checkpoint): the median over runs of the batch-1 median and p95 latency,
+    the chunk rate it allows (1 / median) and the rate the task needs (control rate / executed actions per chunk).
+    Timings from different machines are never pooled: a folder grown across sessions gets one row per machine."""
     from mpdiff.tasks import get_task
 
-    groups: dict[tuple[str, str], list[Row]] = defaultdict(list)
+    def machine(r: Row) -> str:
+        m = r.result.get("machine") or {}
+        return f"{m.get('cpu')}, {m.get('torch_threads')} threads, {m.get('device')}"
+
+    groups: dict[tuple[str, str, str], list[Row]] = defaultdict(list)
     for r in rows:
         if r.checkpoint == "last" and r.result.get("latency_ms"):
-            groups[r.task, r.policy].append(r)
+            groups[r.task, r.policy, machine(r)].append(r)
     out = []
-    for (task, policy), rs in sorted(groups.items()):
+    for (task, policy, where), rs in sorted(groups.items()):
         median = statistics.median(r.result["latency_ms"]["median_ms"] for r in rs)
         p95 = statistics.median(r.result["latency_ms"]["p95_ms"] for r in rs)
         hz = rs[0].result.get("control_hz") or 1 / get_task(task).dt
         needed = hz / rs[0].result["t_act"]
-        m = rs[0].result.get("machine") or {}
         out.append({"task": task, "policy": policy, "runs": len(rs), "median_ms": median, "p95_ms": p95,
-                    "chunk_rate_hz": 1000 / median, "needed_hz": needed,
-                    "machine": f"{m.get('cpu')}, {m.get('torch_threads')} threads, {m.get('device')}"})
+                    "chunk_rate_hz": 1000 / median, "needed_hz": needed, "machine": where})
     return out
 
 
@@ -310,13 +313,14 @@ def latency_figure(lat: list[dict], path: Path) -> bool:
         return False
     plt = _plt()
     tasks = sorted({r["task"] for r in lat})
-    policies = list(dict.fromkeys(r["policy"] for r in lat))
+    machines = list(dict.fromkeys(r["machine"] for r in lat))
+    series = list(dict.fromkeys((r["policy"], r["machine"]) for r in lat))  # one bar per policy and machine
     fig, ax = plt.subplots(figsize=(max(6.0, 1.4 * len(tasks) + 2), 4.0))
-    width = 0.8 / len(policies)
-    for i, p in enumerate(policies):
-        values = {r["task"]: r["median_ms"] for r in lat if r["policy"] == p}
-        ax.bar(np.arange(len(tasks)) + (i - (len(policies) - 1) / 2) * width,
-               [values.get(t, np.nan) for t in tasks], width, label=p)
+    width = 0.8 / len(series)
+    for i, (p, m) in enumerate(series):
+        values = {r["task"]: r["median_ms"] for r in lat if (r["policy"], r["machine"]) == (p, m)}
+        ax.bar(np.arange(len(tasks)) + (i - (len(series) - 1) / 2) * width, [values.get(t, np.nan) for t in tasks],
+               width, label=p if len(machines) == 1 else f"{p} ({m.split(',')[0]})")
     ax.set_yscale("log")
     ax.set_xticks(np.arange(len(tasks)), tasks)
     ax.set_ylabel("batch-1 latency, median (ms)")
