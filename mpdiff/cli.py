@@ -195,7 +195,9 @@ def _add_demos(sub: argparse._SubParsersAction) -> None:
         "demos", formatter_class=_Formatter, help="record scripted demonstrations of a simulated task",
         description="Run the task's scripted demonstrator (human-like: velocity-limited, delayed, several"
                     " strategies) and write one folder per successful demonstration, one .npz per key, plus a"
-                    " dataset.yaml that mpdiff train reads. Failed episodes are retried with a new seed.",
+                    " dataset.yaml that mpdiff train reads. A failed episode is retried with a new seed (5 tries);"
+                    " an index whose tries all fail is replaced by the next unused index, so that the folder holds"
+                    " N demonstrations.",
         epilog="example:\n  mpdiff demos --task btm --num 150 --out data/btm --workers 2")
     demos.add_argument("--task", required=True, choices=EXPERT_TASKS, metavar="TASK",
                        help=f"a task with a scripted demonstrator: {_one_of(EXPERT_TASKS)}")
