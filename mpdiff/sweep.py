@@ -358,20 +358,13 @@ def merge_grids(before: Grid, grid: Grid) -> Grid:
                                data=before.data | grid.data, record=before.record | grid.record)
 
 
-def _plain(value: Any) -> Any:
-    """Tuples as lists, recursively, for YAML and JSON."""
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    return value
-
-
 def grid_yaml(grid: Grid) -> bytes:
     """A grid file that `load_grid` reads back as `grid`."""
     import yaml
 
-    return yaml.safe_dump(_plain(dataclasses.asdict(grid)), sort_keys=False).encode()
+    from mpdiff.config import to_dict
+
+    return yaml.safe_dump(to_dict(grid), sort_keys=False).encode()
 
 
 def sweep(grid_path: str | Path, out: str | Path | None = None, *, backend: str = "local", address: str | None = None,
@@ -402,7 +395,7 @@ def sweep(grid_path: str | Path, out: str | Path | None = None, *, backend: str 
     write_bytes_atomic(previous, Path(grid_path).read_bytes() if merged == grid else grid_yaml(merged))
     with open(out / "grids.jsonl", "a") as f:
         f.write(json.dumps({"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": platform.node(),
-                            "grid": _plain(dataclasses.asdict(grid))}) + "\n")
+                            "grid": dataclasses.asdict(grid)}) + "\n")
     data = prepare_data(grid, out, workers=min(max_parallel, 2), progress=progress)
     specs = expand(grid, out, data, threads, device)
     todo = [s for s in specs if not (Path(s.run_dir) / "sweep.json").exists()]

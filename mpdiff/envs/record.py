@@ -134,7 +134,7 @@ def record_demos(task: str, num: int, out: Path, seed: int = 0, workers: int = 1
             next_index += extra
     bar.close()
     originals = [i for i in failed if i < num]
-    replacements = [i for i in range(num, next_index) if i not in set(failed)]
+    replacements = sorted(set(range(num, next_index)) - set(failed))
     replaced = dict(zip(originals, replacements, strict=False))
     missing = originals[len(replacements):]
     description = spec.dataset_spec() | ({"image_keys": ["rgb"]} if images else {})  # cameras: `train --obs rgb`
