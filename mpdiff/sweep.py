@@ -197,6 +197,27 @@ def ensure_trained(run: Path, data: str | Path, policy: str, preset: str, *, tas
     return "resumed"
 
 
+def checkpoint_step(run: Path, checkpoint: str) -> int | None:
+    """The training step at which RUN/checkpoints/CHECKPOINT was saved, None without one."""
+    state = run / "checkpoints" / checkpoint / "state.json"
+    return json.loads(state.read_text())["step"] if state.exists() else None
+
+
+def copy_result(src: Path, dst: Path, checkpoint: str) -> None:
+    """Writes the eval result SRC (with its episodes and paths) as DST, the result of `checkpoint`, a checkpoint
+    that holds the same weights; the evaluation is seeded, so evaluating it again would give the same numbers."""
+    from mpdiff.io import write_bytes_atomic, write_json_atomic
+
+    result = json.loads(src.read_text())
+    files = {}
+    for key, name in result.get("files", {}).items():
+        if isinstance(name, str) and name.startswith(src.stem + ".") and (src.parent / name).exists():
+            files[key] = dst.stem + name[len(src.stem):]
+            write_bytes_atomic(dst.parent / files[key], (src.parent / name).read_bytes())
+    write_json_atomic(dst, {**result, "checkpoint": checkpoint, "same_weights_as": result["checkpoint"],
+                            "files": {**result.get("files", {}), **files}})
+
+
 def result_path(spec: RunSpec, checkpoint: str) -> Path:
     e = spec.eval
     return Path(spec.run_dir) / "eval" / f"sweep-{checkpoint}-{e.reset_seed}-{e.episodes}.json"
@@ -220,14 +241,20 @@ def run_one(spec: RunSpec) -> dict:
                             num_demos=spec.num_demos, overrides=spec.overrides, seed=spec.seed, device=device,
                             progress=False)
     trained = time.perf_counter()
-    results = {}
+    results, by_step = {}, {}
     for checkpoint in spec.eval.checkpoints:
         path = result_path(spec, checkpoint)
+        step = checkpoint_step(Path(spec.run_dir), checkpoint)
+        if not path.exists() and step is not None and step in by_step:
+            # `best` saved at the last step holds the weights of `last`, and the evaluation is seeded: same result
+            copy_result(by_step[step], path, checkpoint)
         if not path.exists():
             cfg = RolloutConfig(task=spec.task, episodes=spec.eval.episodes, reset_seed=spec.eval.reset_seed,
                                 workers=spec.eval.workers, control_hz=spec.eval.control_hz)
             evaluate(spec.run_dir, cfg, path, checkpoint=checkpoint, device=device, progress=False, force=True,
                      latency_calls=spec.eval.latency_calls)
+        if step is not None:
+            by_step.setdefault(step, path)
         r = json.loads(path.read_text())
         results[checkpoint] = {"file": str(path.relative_to(spec.run_dir)), "successes": r["successes"],
                                "episodes": r["episodes"], "success_rate": r["success_rate"],

@@ -495,7 +495,9 @@ class Trainer:
         if self.by_eval and self.ddp.main and (step % tc.eval_every == 0 or step == tc.steps):
             result = self.eval_hook(self.ema.module, self.norm, step)
             self.metrics.write({"step": step, "kind": "eval", **result})
-            if result.get("score", -math.inf) > self.best["score"]:
+            # A tie goes to the later checkpoint, as the authors' loop (reference-mpd.md 3.6): once the selection
+            # rollouts saturate (48/48 on BTM and RT from 1000-3000 steps) the longer-trained weights are kept.
+            if result.get("score", -math.inf) >= self.best["score"]:
                 self.best, improved = {"score": result["score"], "step": step}, True
         if improved:
             self.checkpoint("best")

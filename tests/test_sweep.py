@@ -223,3 +223,27 @@ def test_a_folder_grown_by_two_commands_keeps_the_union_of_their_grids(tmp_path:
     (tmp_path / "m.yaml").write_bytes(grid_yaml(merged))
     assert load_grid(tmp_path / "m.yaml") == merged
     assert merge_grids(merged, first) == merged  # an earlier command again changes nothing
+
+
+@needs_oa
+def test_best_saved_at_the_last_step_reuses_the_evaluation_of_the_same_weights(tmp_path: Path) -> None:
+    # 1-episode selection rollouts of a 20-step model all score 0: the tie goes to the last step, so `best` and
+    # `last` hold the same weights and the sweep evaluates them once; a fresh evaluation gives the same result
+    from mpdiff.eval.evaluate import evaluate
+    from mpdiff.eval.rollout import RolloutConfig
+
+    grid = write_grid(tmp_path / "g.yaml", policies="[mpd]", seeds="[0]",
+                      overrides="{train.steps: 20, train.checkpoint_every: 10, train.val_every: 10, "
+                                "train.eval_every: 10, train.eval_episodes: 1}",
+                      eval="{episodes: 1, latency_calls: 2, checkpoints: [best, last]}")
+    assert main(["sweep", str(grid), "--out", str(tmp_path / "s"), *SERIAL]) == 0
+    run = tmp_path / "s" / "oa" / "mpd" / "n8" / "seed0"
+    best, last = (json.loads((run / "eval" / f"sweep-{c}-5000-1.json").read_text()) for c in ("best", "last"))
+    assert best["training_steps"] == last["training_steps"] == 20 and "same_weights_as" not in best
+    assert last["same_weights_as"] == "best" and last["checkpoint"] == "last"
+    assert last["files"]["episodes"] == "sweep-last-5000-1.episodes.jsonl"
+    assert (run / "eval" / "sweep-last-5000-1.episodes.jsonl").exists()
+    again = evaluate(run, RolloutConfig(task="oa", episodes=1, reset_seed=5000), tmp_path / "again.json",
+                     checkpoint="last", progress=False, latency_calls=2)
+    assert again["metrics"] == last["metrics"] and again["successes"] == last["successes"]
+    assert main(["report", str(run)]) == 0  # the copied result reads like any other

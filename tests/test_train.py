@@ -164,6 +164,18 @@ def test_an_eval_hook_chooses_the_best_checkpoint_instead_of_the_validation_loss
     assert len(records(tmp_path / "run", "val")) == 6  # validation still runs and is logged
 
 
+@needs_oa
+def test_a_tie_in_the_selection_score_goes_to_the_later_checkpoint(tmp_path: Path) -> None:
+    # as the authors' loop: once 48/48 is reached at every evaluation, `best` must be the longest-trained one
+    cfg, demos = resolve_config(str(OA), "mpd", "tiny", "oa", 8, {"train.eval_every": 50, "train.val_every": 0},
+                                steps=150)
+    scores = {50: 0.5, 100: 1.0, 150: 1.0}
+    result = train(cfg, tmp_path / "run", demos=demos, eval_hook=lambda p, n, step: {"score": scores[step]},
+                   progress=False)
+    assert result["best"] == {"score": 1.0, "step": 150}
+    assert json.loads((tmp_path / "run" / "checkpoints" / "best" / "state.json").read_text())["step"] == 150
+
+
 def test_the_selection_score_needs_success_and_modes() -> None:
     # measured selection rollouts: 48/48 in one mode (seed 1, all demonstrations, step 8000) must lose to 38/48
     # at entropy 0.78 (the same run's step 16000); above 0.7 more successes win (seed 0: 46/48 at 0.77, step
