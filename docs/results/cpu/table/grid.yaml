@@ -1,6 +1,7 @@
 name: bench-cpu-table
 tasks:
 - btm
+- rt
 policies:
 - mpd
 - beso
