@@ -199,7 +199,9 @@ def ensure_trained(run: Path, data: str | Path, policy: str, preset: str, *, tas
 
 def checkpoint_step(run: Path, checkpoint: str) -> int | None:
     """The training step at which RUN/checkpoints/CHECKPOINT was saved, None without one."""
-    state = run / "checkpoints" / checkpoint / "state.json"
+    from mpdiff.checkpoint import STATE
+
+    state = run / "checkpoints" / checkpoint / STATE
     return json.loads(state.read_text())["step"] if state.exists() else None
 
 
