@@ -114,8 +114,16 @@ def resolve_config(data: str, policy_name: str, preset: str = "cpu", task: str |
     over = nested(overrides or {})
     fmt = formats.detect_format(data) if data_format is None else data_format
     spec, source = formats.training_spec(data, fmt, task, mapping, data_filter, num_demos)
-    if "data" in over:
-        spec = from_dict(DatasetSpec, merge(to_dict(spec), over.pop("data")), prefix="data.")
+    task_presets = load_preset("tasks.yaml").get(task or "", {})
+    profile_of = PRESET_OF.get(policy_name, policy_name)  # a task's refinements of MPD apply to its one-step form
+    policy_over = merge(task_presets.get("policy", {}).get(profile_of, {}),
+                        task_presets.get("policy_by_profile", {}).get(preset, {}).get(profile_of, {}))
+    # a task may refine the dataset description (`data:`) and the training loop (`train:`) for one policy; the
+    # user's data.* and train.* come last
+    data_over = merge(policy_over.pop("data", {}), over.pop("data", {}))
+    policy_train = policy_over.pop("train", {})
+    if data_over:
+        spec = from_dict(DatasetSpec, merge(to_dict(spec), data_over), prefix="data.")
     if obs not in OBS_CHOICES:
         raise InputError(f"--obs: expected one of {', '.join(OBS_CHOICES)}, got {obs!r}")
     if obs == "state":
@@ -124,9 +132,8 @@ def resolve_config(data: str, policy_name: str, preset: str = "cpu", task: str |
         cameras = spec.image_keys or (CAMERA_KEY,)
         spec = dataclasses.replace(spec, image_keys=cameras, obs_keys=() if obs == "rgb" else spec.obs_keys,
                                    velocities={} if obs == "rgb" else spec.velocities)
-    task_presets = load_preset("tasks.yaml").get(task or "", {})
     train_values = merge(load_preset("train.yaml")[preset], task_presets.get("train", {}).get(preset, {}))
-    train_values = merge(train_values, over.pop("train", {}))
+    train_values = merge(merge(train_values, policy_train), over.pop("train", {}))
     if steps is not None:
         train_values["steps"] = steps
     if seed is not None:
@@ -137,9 +144,6 @@ def resolve_config(data: str, policy_name: str, preset: str = "cpu", task: str |
     obs_dim = sum(int(demos[0].arrays[spec.velocities.get(k, k)][0].size)
                   for k in spec.obs_keys)
     action_dim = int(demos[0].arrays[spec.action_key][0].size)
-    profile_of = PRESET_OF.get(policy_name, policy_name)  # a task's refinements of MPD apply to its one-step form
-    policy_over = merge(task_presets.get("policy", {}).get(profile_of, {}),
-                        task_presets.get("policy_by_profile", {}).get(preset, {}).get(profile_of, {}))
     policy_over = merge(policy_over, over)
     policy_over["dt"] = spec.dt
     if spec.image_keys:

@@ -80,6 +80,31 @@ def test_obstacle_avoidance_presets_follow_the_authors(policy: str, preset: str)
     assert cfg.dataset.obs_keys == ("agent_pos",) and len(demos) == 2
 
 
+@needs_oa
+def test_a_task_preset_may_refine_one_policys_dataset_and_training_loop(monkeypatch: pytest.MonkeyPatch) -> None:
+    # tasks.yaml: `data:` and `train:` inside a policy's refinement reach only that policy, after the task's
+    # `train:` and before the user's data.* and train.*.
+    from paths import OA
+
+    import mpdiff.train
+    from mpdiff.config import load_preset
+
+    presets = {"tasks.yaml": {"oa": {
+        "policy_by_profile": {"tiny": {"mpd": {"data": {"pad_start": 2, "pad_end": 11},
+                                               "train": {"grad_clip": 1.0, "steps": 30}}}},
+        "train": {"tiny": {"steps": 20, "val_every": 10}}}}}
+    monkeypatch.setattr(mpdiff.train, "load_preset", lambda name: presets.get(name) or load_preset(name))
+    mpd, _ = mpdiff.train.resolve_config(str(OA), "mpd", "tiny", task="oa", num_demos=2)
+    assert (mpd.dataset.pad_start, mpd.dataset.pad_end) == (2, 11)
+    assert (mpd.train.grad_clip, mpd.train.steps, mpd.train.val_every) == (1.0, 30, 10)
+    assert "data" not in mpd.policy and "train" not in mpd.policy
+    beso, _ = mpdiff.train.resolve_config(str(OA), "beso", "tiny", task="oa", num_demos=2)
+    assert (beso.dataset.pad_start, beso.train.grad_clip, beso.train.steps) == (0, 0.0, 20)
+    user, _ = mpdiff.train.resolve_config(str(OA), "mpd", "tiny", task="oa", num_demos=2,
+                                          overrides={"data.pad_end": 5, "train.grad_clip": 0.5})
+    assert (user.dataset.pad_start, user.dataset.pad_end, user.train.grad_clip) == (2, 5, 0.5)
+
+
 def _leaves(tree: dict, prefix: str = "") -> dict:
     out = {}
     for key, value in tree.items():

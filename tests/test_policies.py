@@ -329,20 +329,29 @@ def test_mpd_condition_on_init_lets_the_network_see_the_start() -> None:
     torch.testing.assert_close(scaled._state(state, pos, vel), policy._state(state, pos, 12.0 * vel))
 
 
-def test_mpd_flat_obs_tokens_give_one_condition_token_of_the_whole_history() -> None:
-    # obs_tokens "flat": the memory holds the noise token and one token of the history, oldest first, then the start.
+@pytest.mark.parametrize("name", ["mpd", "beso", "dp_t"])
+def test_flat_obs_tokens_give_one_condition_token_of_the_whole_history(name: str) -> None:
+    # obs_tokens "flat": the memory holds the noise token and one token of the history, oldest first (for MPD with
+    # condition_on_init, then the start).
     pos, vel = torch.randn(4, 2), torch.randn(4, 2)
-    state = torch.randn(4, 3, 2)
-    policy = mpdiff.make_policy("mpd", obs_dim=2, action_dim=2, preset="tiny",
-                                overrides={"obs_tokens": "flat", "condition_on_init": True}).eval()
-    tokens = policy._state(state, pos, vel)
-    start = torch.cat([pos, vel * policy.config.dt], dim=-1)
-    torch.testing.assert_close(tokens, torch.cat([state.flatten(1), start], dim=-1)[:, None])
-    assert policy.net.condition(torch.rand(4), tokens)[0][0].shape[2] == 2  # keys of 1 + 1 memory tokens
-    chunk = policy.predict(state, pos, vel, generator=torch.Generator().manual_seed(0))
+    obs = torch.randn(4, 3, 2)
+    over = {"obs_tokens": "flat"} | ({"condition_on_init": True} if name == "mpd" else {})
+    policy = mpdiff.make_policy(name, obs_dim=2, action_dim=2, preset="tiny", overrides=over).eval()
+    state = policy.encode(obs)
+    torch.testing.assert_close(state, obs.flatten(1)[:, None])
+    if name == "mpd":
+        state = policy._state(state, pos, vel)
+        start = torch.cat([pos, vel * policy.config.dt], dim=-1)
+        torch.testing.assert_close(state, torch.cat([obs.flatten(1), start], dim=-1)[:, None])
+    assert policy.net.condition(torch.rand(4), state)[0][0].shape[2] == 2  # keys of 1 + 1 memory tokens
+    steps = mpdiff.make_policy(name, obs_dim=2, action_dim=2, preset="tiny",
+                               overrides={k: v for k, v in over.items() if k != "obs_tokens"}).eval()
+    assert steps.net.condition(torch.rand(4), steps._state(steps.encode(obs), pos, vel) if name == "mpd"
+                               else steps.encode(obs))[0][0].shape[2] == 4  # 1 + t_obs
+    chunk = policy.predict(obs, pos, vel, generator=torch.Generator().manual_seed(0))
     assert chunk.shape == (4, policy.config.t_pred, 2) and torch.isfinite(chunk).all()
     with pytest.raises(ValueError, match="obs_tokens"):
-        mpdiff.make_policy("mpd", obs_dim=2, action_dim=2, preset="tiny", overrides={"obs_tokens": "pooled"})
+        mpdiff.make_policy(name, obs_dim=2, action_dim=2, preset="tiny", overrides={"obs_tokens": "pooled"})
 
 
 @pytest.mark.parametrize("backbone", ["transformer", "mlp", "unet"])

@@ -65,6 +65,9 @@ class PolicyConfig:
     t_act: int = 12  # executed steps per chunk before re-planning
     dt: float = 0.1  # control period, s
     predict_past: bool = False  # also denoise the t_obs - 1 past actions (the baselines)
+    obs_tokens: str = "steps"  # transformers' condition: one token per observation step (the authors'), or "flat":
+    # one token of the whole history, flattened (as the U-Net's FiLM input), so that a linear map sees its
+    # differences (DP-C's U-Net always reads the flattened history)
     optim: OptimConfig = field(default_factory=OptimConfig)
     images: ImageConfig = field(default_factory=ImageConfig)  # cameras; none: state only
 
@@ -78,11 +81,18 @@ class PolicyConfig:
             raise ValueError(f"t_act must be in [1, t_pred={self.t_pred}], got {self.t_act}")
         if not self.dt > 0:
             raise ValueError(f"dt must be > 0, got {self.dt}")
+        if self.obs_tokens not in ("steps", "flat"):
+            raise ValueError(f"obs_tokens must be 'steps' or 'flat', got {self.obs_tokens!r}")
 
     @property
     def horizon(self) -> int:
         """Action steps the network denoises: t_pred, plus t_obs - 1 past steps when predict_past."""
         return self.t_pred + (self.t_obs - 1 if self.predict_past else 0)
+
+    @property
+    def cond_tokens(self) -> int:
+        """Observation tokens of a transformer's condition: t_obs, or 1 with obs_tokens "flat"."""
+        return self.t_obs if self.obs_tokens == "steps" else 1
 
     @property
     def window(self) -> int:
@@ -197,9 +207,13 @@ class Policy(nn.Module):
 
     def encode(self, obs: Tensor, images: dict[str, Tensor] | None = None,
                generator: torch.Generator | None = None) -> Tensor:
-        """The network's observation condition: (B, t_obs, O') tokens or (B, O') for DP-C. Frames are scaled to
-        [0, 1] and cropped to images.crop: at random in training mode (one crop per sample, from `generator`),
-        centred otherwise."""
+        """The network's observation condition: (B, t_obs, O') tokens, (B, 1, t_obs O') with obs_tokens "flat",
+        or (B, O') for DP-C. Frames are scaled to [0, 1] and cropped to images.crop: at random in training mode
+        (one crop per sample, from `generator`), centred otherwise."""
+        state = self._encode(obs, images, generator)
+        return state.flatten(1)[:, None] if self.config.obs_tokens == "flat" and state.dim() == 3 else state
+
+    def _encode(self, obs: Tensor, images: dict[str, Tensor] | None, generator: torch.Generator | None) -> Tensor:
         if not self.config.images.keys:
             return self.encoder(obs)
         crop = self.config.images.crop

@@ -45,8 +45,9 @@ class BESOPolicy(Policy):
         c = config
         self.diffusion = ScoreDiffusion(c.diffusion, "edm", c.loss_weighting)
         self.encoder = make_encoder("tokens", c.obs_dim, c.t_obs, c.images)
-        self.net = CausalTransformer(c.net, c.action_dim, self.encoder.out_dim, c.t_obs, c.horizon, c.action_dim,
-                                     readout="all", memory_mask=c.predict_past)
+        self.net = CausalTransformer(c.net, c.action_dim, self.encoder.out_dim * (c.t_obs // c.cond_tokens),
+                                     c.cond_tokens, c.horizon, c.action_dim, readout="all",
+                                     memory_mask=c.predict_past)
 
     def denoise(self, x: Tensor, sigma: Tensor, state: Tensor, cond: Cond | None = None) -> Tensor:
         """D(x; sigma) for x (B, H, D), sigma (B,), state (B, t_obs, O') -> (B, H, D); `cond` is the network's

@@ -108,8 +108,9 @@ class DPTPolicy(DiffusionPolicy):
         super().__init__(config)
         c = config
         self.encoder = make_encoder("tokens", c.obs_dim, c.t_obs, c.images)
-        self.net = CausalTransformer(c.net, c.action_dim, self.encoder.out_dim, c.t_obs, c.horizon, c.action_dim,
-                                     readout="all", memory_mask=c.predict_past)
+        self.net = CausalTransformer(c.net, c.action_dim, self.encoder.out_dim * (c.t_obs // c.cond_tokens),
+                                     c.cond_tokens, c.horizon, c.action_dim, readout="all",
+                                     memory_mask=c.predict_past)
 
 
 class DPCPolicy(DiffusionPolicy):

@@ -66,8 +66,6 @@ class MPDConfig(PolicyConfig):
     unet: UNetConfig = field(default_factory=UNetConfig)
     condition_on_init: bool = False  # also give the network init_pos and init_vel * init_vel_steps * dt (the start)
     init_vel_steps: float = 1.0  # the start velocity as the displacement over this many control steps (1: one step)
-    obs_tokens: str = "steps"  # steps: one condition token per observation step (the authors'); flat: one token of
-    # the whole history, flattened (as the U-Net's FiLM input), so that a linear map sees its differences
     readout: str = "last"  # transformer: the last token (the authors') or "flat" (all tokens) -> ProDMP parameters
     precond: str = "trajectory"  # trajectory: c_skip 0, c_out 1 (the authors'); edm: EDM's around fit(x) (see above)
     loss_weighting: str = "none"  # none: MSE of D (the authors'); edm: lambda = 1 / c_out^2 (with precond edm)
@@ -76,8 +74,6 @@ class MPDConfig(PolicyConfig):
         super().__post_init__()
         if self.backbone not in BACKBONES:
             raise ValueError(f"backbone must be one of {BACKBONES}, got {self.backbone!r}")
-        if self.obs_tokens not in ("steps", "flat"):
-            raise ValueError(f"obs_tokens must be 'steps' or 'flat', got {self.obs_tokens!r}")
         if self.readout not in ("last", "flat"):
             raise ValueError(f"readout must be 'last' or 'flat', got {self.readout!r}")
         if self.precond not in PRECONDS:
@@ -105,7 +101,7 @@ class MPDPolicy(Policy):
         )
         self.diffusion = ScoreDiffusion(c.diffusion, PRECONDS[c.precond], c.loss_weighting)
         self.encoder = make_encoder("tokens", c.obs_dim, c.t_obs, c.images)
-        tokens = c.t_obs if c.obs_tokens == "steps" else 1  # condition tokens, each of cond_dim features
+        tokens = c.cond_tokens  # condition tokens, each of cond_dim features
         cond_dim = self.encoder.out_dim * (c.t_obs // tokens) + (2 * c.action_dim if c.condition_on_init else 0)
         if c.backbone == "mlp":
             self.net: CausalTransformer | FiLMMLP | UNetReadout = FiLMMLP(c.mlp, c.action_dim, cond_dim, tokens,
@@ -139,11 +135,10 @@ class MPDPolicy(Policy):
         return params
 
     def _state(self, state: Tensor, init_pos: Tensor, init_vel: Tensor) -> Tensor:
-        """The network's condition tokens: the encoded observations (B, t_obs, O'), or with obs_tokens "flat" one
-        token of them all (B, 1, t_obs O'); with condition_on_init also the ProDMP's start (init_pos,
-        init_vel init_vel_steps dt) on every token."""
+        """The network's condition tokens: the encoded observation tokens (B, cond_tokens, O') (Policy.encode),
+        with condition_on_init also the ProDMP's start (init_pos, init_vel init_vel_steps dt) on every token."""
         c = self.config
-        tokens = state if c.obs_tokens == "steps" else state.flatten(1)[:, None]
+        tokens = state
         if not c.condition_on_init:
             return tokens
         start = torch.cat([init_pos, init_vel * (c.init_vel_steps * c.dt)], dim=-1)

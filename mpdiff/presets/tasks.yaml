@@ -1,5 +1,7 @@
 # Per-task refinements: `policy` overrides per policy name (applied to every profile), `policy_by_profile` per
-# profile and policy name (applied after `policy`), `train` per profile (fields of TrainConfig).
+# profile and policy name (applied after `policy`), `train` per profile (fields of TrainConfig). Inside a policy's
+# refinement, `data` refines the dataset description (DatasetSpec) and `train` the training loop for that policy
+# alone (after the task's `train`).
 #
 # oa: N 12 ProDMP basis functions at dt 1/30 s, as the authors' obstacle-avoidance config (reference-mpd.md §1.9).
 #     cpu: every policy trains 20000 steps, re-plans after 6 of its 12 steps, and keeps as `best` the checkpoint
