@@ -40,9 +40,9 @@ class BenchProfile:
     data_demos: tuple[int, ...] = DATA_EFFICIENCY_DEMOS
 
 
-# cpu: 5000 training steps (OA 20000), so selection every 1000 steps; paper: 50000 steps, every 5000 on 100
-# episodes, as the paper evaluates every 100 of its 3000 epochs on 100 episodes; tiny: a smoke test of the
-# pipeline in well under a minute per run, whose numbers mean nothing.
+# cpu: 5000 training steps (OA 40000), selection every 1000 steps (on OA too, where tasks.yaml says 2000);
+# paper: 50000 steps, every 5000 on 100 episodes, as the paper evaluates every 100 of its 3000 epochs on 100
+# episodes; tiny: a smoke test of the pipeline in well under a minute per run, whose numbers mean nothing.
 PROFILES = {"cpu": BenchProfile(eval_every=1000, eval_episodes=48),
             "paper": BenchProfile(eval_every=5000, eval_episodes=100),
             "tiny": BenchProfile(eval_every=10, eval_episodes=1, episodes=1, latency_calls=2, steps=20, record=3,

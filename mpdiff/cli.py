@@ -170,7 +170,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--preset", default="cpu", choices=PRESET_NAMES, metavar="PRESET",
                     help="model and budget profile: paper (the paper's, for a GPU), cpu (2 cores), tiny (tests); "
                          "a task may refine it (presets/tasks.yaml: with --task oa, cpu MPD uses its own recipe "
-                         "and every cpu policy trains 20000 steps, re-plans after 6 steps and is selected by rollouts)")
+                         "and every cpu policy trains 40000 steps, re-plans after 6 steps and is selected by rollouts)")
     tr.add_argument("--steps", type=_positive_int, default=None, metavar="N",
                     help="optimiser steps (default: the profile's)")
     tr.add_argument("--num-demos", type=_positive_int, default=None, metavar="K",
@@ -456,7 +456,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
                "  mpdiff bench --profile paper --backend ray --device cuda      # one GPU per run on a Ray cluster\n"
                "  mpdiff report bench/cpu                                      # the report again")
     be.add_argument("--profile", default="cpu", choices=tuple(PROFILES),
-                    help="cpu: 5000 training steps (OA 20000), sized for 2 cores; paper: the authors' sizes, for"
+                    help="cpu: 5000 training steps (OA 40000), sized for 2 cores; paper: the authors' sizes, for"
                          " GPUs; tiny: a smoke test of the pipeline (3 demonstrations, 20 steps, 1 episode)")
     be.add_argument("--tasks", nargs="+", default=list(PAPER_TASKS), metavar="TASK",
                     help=f"tasks (default: {' '.join(PAPER_TASKS)})")

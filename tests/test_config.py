@@ -67,16 +67,23 @@ def test_obstacle_avoidance_presets_follow_the_authors(policy: str, preset: str)
     assert (p["t_obs"], p["t_pred"], p["obs_dim"], p["action_dim"]) == (3, 12, 2, 2)
     if policy == "mpd":
         assert p["prodmp"]["num_basis"] == 12
-    # The cpu MPD's own recipe for this task (tasks.yaml); the paper profile keeps the authors' settings.
+    # The cpu MPD's own recipe for this task (tasks.yaml), the paper's transformer in every profile; the paper
+    # profile keeps the authors' settings.
+    if policy == "mpd":
+        assert p["backbone"] == "transformer" and not p["condition_on_init"]
     if policy == "mpd" and preset == "cpu":
-        assert (p["backbone"], p["condition_on_init"], p["optim"]["lr"], p["t_act"]) == ("unet", True, 1e-4, 6)
+        assert (p["obs_tokens"], p["net"]["memory_norm"], p["net"]["dropout_attn"]) == ("flat", True, 0.0)
+        assert (p["optim"]["lr"], tuple(p["optim"]["betas"])) == (5e-4, (0.9, 0.95))
         assert (p["diffusion"]["sigma_min"], p["diffusion"]["sigma_max"], p["diffusion"]["num_steps"]) == (0.01, 2.0, 5)
+        assert (cfg.dataset.pad_start, cfg.dataset.pad_end, cfg.train.grad_clip) == (2, 11, 1.0)
     elif policy == "mpd":
-        assert p["backbone"] == "transformer" and p["diffusion"]["sigma_max"] == 10.0
-    assert cfg.train.steps == {"paper": 50000, "cpu": 20000, "tiny": 200}[preset]
+        assert p["obs_tokens"] == "steps" and p["diffusion"]["sigma_max"] == 10.0
+    if not (policy == "mpd" and preset == "cpu"):  # the dataset and the loop as the authors' for the others
+        assert (cfg.dataset.pad_start, cfg.dataset.pad_end, cfg.train.grad_clip) == (0, 0, 0.0)
+    assert cfg.train.steps == {"paper": 50000, "cpu": 40000, "tiny": 200}[preset]
     assert p["t_act"] == (6 if preset == "cpu" else 12)
-    # cpu: `best` by closed-loop success every 1000 steps (48 episodes); elsewhere by validation loss
-    assert (cfg.train.eval_every, cfg.train.eval_episodes) == ((1000, 48) if preset == "cpu" else (0, 48))
+    # cpu: `best` by closed-loop success every 2000 steps (48 episodes); elsewhere by validation loss
+    assert (cfg.train.eval_every, cfg.train.eval_episodes) == ((2000, 48) if preset == "cpu" else (0, 48))
     assert cfg.dataset.obs_keys == ("agent_pos",) and len(demos) == 2
 
 

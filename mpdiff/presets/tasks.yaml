@@ -4,11 +4,14 @@
 # alone (after the task's `train`).
 #
 # oa: N 12 ProDMP basis functions at dt 1/30 s, as the authors' obstacle-avoidance config (reference-mpd.md §1.9).
-#     cpu: every policy trains 20000 steps, re-plans after 6 of its 12 steps, and keeps as `best` the checkpoint
-#     with the highest success rate x min(1, mode entropy / 0.7) in 48 closed-loop episodes every 1000 steps.
-#     MPD uses Diffusion Policy's 1-D U-Net (64/128/256) read out linearly as the ProDMP parameters and seeing the
-#     ProDMP's start, at lr 1e-4, with noise levels for the scale of the chunks (sigma in [0.01, 2], training
-#     median 0.14, 5 Euler steps). The measurements: docs/experiments/obstacle-avoidance.md.
+#     cpu: every policy trains 40000 steps (the authors' budget was about 48k), re-plans after 6 of its 12 steps,
+#     and keeps as `best` the checkpoint with the highest success rate x min(1, mode entropy / 0.7) in 48
+#     closed-loop episodes every 2000 steps. MPD is the paper's transformer with one condition token of the
+#     whole observation history (obs_tokens flat) and without the ProDMP's start in it, a LayerNorm on its memory,
+#     no dropout, lr 5e-4 with Adam betas (0.9, 0.95), gradients clipped at norm 1, windows padded as on BTM
+#     (2 copies of the first step, 11 of the last), and noise levels for the scale of the chunks (sigma in
+#     [0.01, 2], training median 0.14, 5 Euler steps). The measurements: docs/experiments/learning.md (1.6d-1.6f);
+#     the U-Net MPD that preceded it: docs/experiments/obstacle-avoidance.md.
 oa:
   policy:
     mpd:
@@ -16,16 +19,18 @@ oa:
   policy_by_profile:
     cpu:
       mpd:
-        backbone: unet
-        condition_on_init: true
-        optim: {lr: 1.0e-4}
+        obs_tokens: flat
+        net: {memory_norm: true, dropout_attn: 0.0}
+        optim: {betas: [0.9, 0.95]}
         diffusion: {sigma_min: 0.01, sigma_max: 2.0, loc: -2.0, scale: 1.0, num_steps: 5}
         t_act: 6
+        data: {pad_start: 2, pad_end: 11}
+        train: {grad_clip: 1.0}
       beso: {t_act: 6}
       dp_t: {t_act: 6}
       dp_c: {t_act: 6}
   train:
-    cpu: {steps: 20000, eval_every: 1000, eval_episodes: 48}
+    cpu: {steps: 40000, eval_every: 2000, eval_episodes: 48}
 # btm, rt, rt_wide: every cpu policy re-plans after 6 of its 12 steps: the BTM markers must end within 3 mm of their
 #     targets, and re-planning corrects the last approach (docs/experiments/learning.md).
 btm:
