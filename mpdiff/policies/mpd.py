@@ -138,11 +138,10 @@ class MPDPolicy(Policy):
         """The network's condition tokens: the encoded observation tokens (B, cond_tokens, O') (Policy.encode),
         with condition_on_init also the ProDMP's start (init_pos, init_vel init_vel_steps dt) on every token."""
         c = self.config
-        tokens = state
         if not c.condition_on_init:
-            return tokens
+            return state
         start = torch.cat([init_pos, init_vel * (c.init_vel_steps * c.dt)], dim=-1)
-        return torch.cat([tokens, start[:, None].expand(-1, tokens.shape[1], -1)], dim=-1)
+        return torch.cat([state, start[:, None].expand(-1, state.shape[1], -1)], dim=-1)
 
     def _loss(self, batch: dict[str, Tensor], state: Tensor, generator: torch.Generator | None) -> Tensor:
         target = batch["action"][:, -self.config.t_pred:]  # a_t .. a_{t + t_pred - 1}
