@@ -2,6 +2,7 @@ name: bench-cpu-table
 tasks:
 - btm
 - rt
+- oa
 policies:
 - mpd
 - beso
@@ -27,5 +28,6 @@ eval:
   workers: 1
   control_hz: null
   latency_calls: 200
-data: {}
+data:
+  oa: /work/shared/data/obstacle_avoidance
 record: {}
