@@ -3,6 +3,7 @@ tasks:
 - btm
 - rt
 - oa
+- glt
 policies:
 - mpd
 - beso
