@@ -17,7 +17,6 @@ POLICIES = ["mpd", "beso", "dp_t", "dp_c"]
 VARIANTS = {name: (name, {}) for name in POLICIES}
 VARIANTS["mpd_mlp"] = ("mpd", {"backbone": "mlp", "condition_on_init": True})
 VARIANTS["mpd_unet"] = ("mpd", {"backbone": "unet", "condition_on_init": True})
-VARIANTS["beso_last"] = ("beso", {"readout": "last"})  # the whole chunk read from the last token, as MPD's weights
 
 
 def train(policy: mpdiff.policies.base.Policy, steps: int, seed: int = 0) -> list[float]:
@@ -45,7 +44,7 @@ def train(policy: mpdiff.policies.base.Policy, steps: int, seed: int = 0) -> lis
 # benchmarks/toy_bimodal.py mpd --steps 700 --seeds 3 --backbone=mlp --condition_on_init=true` gives nearest-mode
 # errors 0.057, 0.073, 0.061 with 47-54 % of samples going right (2026-12-17); its structural tests below run
 # untrained.
-STEPS = {"mpd": 1000, "mpd_mlp": 0, "beso": 600, "dp_t": 500, "dp_c": 400, "mpd_unet": 250, "beso_last": 600}
+STEPS = {"mpd": 1000, "mpd_mlp": 0, "beso": 600, "dp_t": 500, "dp_c": 400, "mpd_unet": 250}
 LEARNERS = [name for name in VARIANTS if STEPS[name] > 0]
 
 
@@ -403,8 +402,3 @@ def test_the_functional_inference_block_equals_the_module_block(name: str, monke
     monkeypatch.setattr(DecoderBlock, "_infer", modules)
     torch.testing.assert_close(policy.predict(obs, pos, vel, generator=torch.Generator().manual_seed(1)), fast,
                                rtol=1e-5, atol=1e-6)
-
-
-def test_beso_readout_is_checked() -> None:
-    with pytest.raises(ValueError, match="readout"):
-        mpdiff.make_policy("beso", obs_dim=2, action_dim=2, preset="tiny", overrides={"readout": "flat"})

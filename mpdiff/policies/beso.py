@@ -26,8 +26,6 @@ class BESOConfig(PolicyConfig):
     diffusion: DiffusionConfig = field(default_factory=lambda: DiffusionConfig(num_steps=5))
     loss_weighting: str = "none"  # none: MSE of D (the MPD authors' code); edm: lambda = 1 / c_out^2 (EDM, BESO)
     net: TransformerConfig = field(default_factory=TransformerConfig)
-    readout: str = "all"  # a linear head on every action token (the authors'), or "last": the last token's output
-    # is the whole chunk, through one linear map (MPD's readout of its ProDMP parameters)
     optim: OptimConfig = field(
         default_factory=lambda: OptimConfig(betas=(0.9, 0.95), warmup_steps=1000, ema_max_decay=0.9999))
 
@@ -35,8 +33,6 @@ class BESOConfig(PolicyConfig):
         super().__post_init__()
         if self.loss_weighting not in LOSS_WEIGHTINGS:
             raise ValueError(f"loss_weighting must be one of {LOSS_WEIGHTINGS}, got {self.loss_weighting!r}")
-        if self.readout not in ("all", "last"):
-            raise ValueError(f"readout must be 'all' or 'last', got {self.readout!r}")
 
 
 class BESOPolicy(Policy):
@@ -49,15 +45,14 @@ class BESOPolicy(Policy):
         c = config
         self.diffusion = ScoreDiffusion(c.diffusion, "edm", c.loss_weighting)
         self.encoder = make_encoder("tokens", c.obs_dim, c.t_obs, c.images)
-        out = c.action_dim if c.readout == "all" else c.horizon * c.action_dim
         self.net = CausalTransformer(c.net, c.action_dim, self.encoder.out_dim * (c.t_obs // c.cond_tokens),
-                                     c.cond_tokens, c.horizon, out, readout=c.readout, memory_mask=c.predict_past)
+                                     c.cond_tokens, c.horizon, c.action_dim, readout="all",
+                                     memory_mask=c.predict_past)
 
     def denoise(self, x: Tensor, sigma: Tensor, state: Tensor, cond: Cond | None = None) -> Tensor:
         """D(x; sigma) for x (B, H, D), sigma (B,), state (B, t_obs, O') -> (B, H, D); `cond` is the network's
         precomputed condition for (sigma, state), if any."""
-        return self.diffusion.denoise(lambda x_in, c_noise: self.net(x_in, c_noise, state, cond=cond).view(x.shape),
-                                      x, sigma)
+        return self.diffusion.denoise(lambda x_in, c_noise: self.net(x_in, c_noise, state, cond=cond), x, sigma)
 
     def _loss(self, batch: dict[str, Tensor], state: Tensor, generator: torch.Generator | None) -> Tensor:
         target = batch["action"][:, -self.config.horizon:]
