@@ -402,3 +402,30 @@ def test_the_functional_inference_block_equals_the_module_block(name: str, monke
     monkeypatch.setattr(DecoderBlock, "_infer", modules)
     torch.testing.assert_close(policy.predict(obs, pos, vel, generator=torch.Generator().manual_seed(1)), fast,
                                rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["beso", "dp_t", "dp_c"])
+def test_relative_action_frame_moves_the_chunk_with_the_current_action(name: str) -> None:
+    # action_frame "relative": the network denoises (a - a_{t-1}) * relative_scale, so with the observations and
+    # the noise fixed, shifting a_{t-1} shifts the whole chunk by as much; in the absolute frame it does not move.
+    obs, vel = torch.randn(3, 3, 2), torch.zeros(3, 2)
+    pos, shift = torch.randn(3, 2) * 0.1, torch.tensor([0.3, -0.2])
+    over = {"action_frame": "relative", "relative_scale": 3.0} | ({"ddpm.clip_sample": None} if name != "beso" else {})
+    for frame_over, moves in ((over, True), ({}, False)):
+        torch.manual_seed(0)
+        policy = mpdiff.make_policy(name, obs_dim=2, action_dim=2, preset="tiny", overrides=frame_over).eval()
+        a = policy.predict(obs, pos, vel, generator=torch.Generator().manual_seed(1))
+        b = policy.predict(obs, pos + shift, vel, generator=torch.Generator().manual_seed(1))
+        expected = shift.expand_as(a) if moves else torch.zeros_like(a)
+        torch.testing.assert_close(b - a, expected, atol=1e-5, rtol=0)
+    # the training target: (a - a_{t-1}) * 3 exactly, so a batch whose actions all equal a_{t-1} has target 0
+    from mpdiff.policies.base import from_frame, to_frame
+    action = torch.randn(2, 5, 2)
+    rel = to_frame(action, action[:, 1], "relative", 3.0)
+    torch.testing.assert_close(rel[:, 1], torch.zeros(2, 2))
+    torch.testing.assert_close(rel, (action - action[:, 1:2]) * 3.0)
+    torch.testing.assert_close(from_frame(rel, action[:, 1], "relative", 3.0), action)
+    with pytest.raises(ValueError, match="action_frame"):
+        mpdiff.make_policy(name, obs_dim=2, action_dim=2, preset="tiny", overrides={"action_frame": "ego"})
+    with pytest.raises(ValueError, match="action_frame"):
+        mpdiff.make_policy("mpd", obs_dim=2, action_dim=2, preset="tiny", overrides={"action_frame": "relative"})

@@ -27,6 +27,7 @@ from mpdiff.data.images import ImageConfig, center_crop, random_crop
 from mpdiff.nets.groups import decay_groups
 
 BATCH_KEYS = ("obs", "action", "init_pos", "init_vel")
+ACTION_FRAMES = ("absolute", "relative")
 
 
 @dataclass(frozen=True)
@@ -68,6 +69,10 @@ class PolicyConfig:
     obs_tokens: str = "steps"  # transformers' condition: one token per observation step (the authors'), or "flat":
     # one token of the whole history, flattened (as the U-Net's FiLM input), so that a linear map sees its
     # differences (DP-C's U-Net always reads the flattened history)
+    action_frame: str = "absolute"  # raw-action policies: denoise the chunk as it is, or "relative": its offsets
+    # from the current action a_{t-1}, times relative_scale, so that every chunk starts near 0 (MPD's ProDMP
+    # starts at a_{t-1} by construction)
+    relative_scale: float = 1.0
     optim: OptimConfig = field(default_factory=OptimConfig)
     images: ImageConfig = field(default_factory=ImageConfig)  # cameras; none: state only
 
@@ -83,6 +88,10 @@ class PolicyConfig:
             raise ValueError(f"dt must be > 0, got {self.dt}")
         if self.obs_tokens not in ("steps", "flat"):
             raise ValueError(f"obs_tokens must be 'steps' or 'flat', got {self.obs_tokens!r}")
+        if self.action_frame not in ACTION_FRAMES:
+            raise ValueError(f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}")
+        if not self.relative_scale > 0:
+            raise ValueError(f"relative_scale must be > 0, got {self.relative_scale}")
 
     @property
     def horizon(self) -> int:
@@ -106,6 +115,17 @@ def dense_times(t_pred: int, dt: float, dt_out: float) -> Tensor:
         raise ValueError(f"dt_out must be in (0, dt={dt}] s, got {dt_out}")
     count = int(t_pred * dt / dt_out + 1e-9)
     return dt_out * torch.arange(1, count + 1, dtype=torch.float64)
+
+
+def to_frame(action: Tensor, init_pos: Tensor, frame: str, scale: float) -> Tensor:
+    """The chunk (B, H, D) in the frame the network denoises: as it is, or (action - init_pos) * scale with
+    init_pos (B, D) the current action a_{t-1}."""
+    return action if frame == "absolute" else (action - init_pos[:, None]) * scale
+
+
+def from_frame(x: Tensor, init_pos: Tensor, frame: str, scale: float) -> Tensor:
+    """The inverse of `to_frame`: (B, H, D) actions."""
+    return x if frame == "absolute" else init_pos[:, None] + x / scale
 
 
 def interpolate_linear(chunk: Tensor, init_pos: Tensor, dt: float, times: Tensor) -> Tensor:

@@ -15,7 +15,7 @@ from mpdiff.diffusion.score import LOSS_WEIGHTINGS, DiffusionConfig, ScoreDiffus
 from mpdiff.nets.conditions import Cond, conditions_by_level
 from mpdiff.nets.encoders import make_encoder
 from mpdiff.nets.transformer import CausalTransformer, TransformerConfig
-from mpdiff.policies.base import OptimConfig, Policy, PolicyConfig, interpolate_linear
+from mpdiff.policies.base import OptimConfig, Policy, PolicyConfig, from_frame, interpolate_linear, to_frame
 
 
 @dataclass(frozen=True)
@@ -55,7 +55,8 @@ class BESOPolicy(Policy):
         return self.diffusion.denoise(lambda x_in, c_noise: self.net(x_in, c_noise, state, cond=cond), x, sigma)
 
     def _loss(self, batch: dict[str, Tensor], state: Tensor, generator: torch.Generator | None) -> Tensor:
-        target = batch["action"][:, -self.config.horizon:]
+        c = self.config
+        target = to_frame(batch["action"][:, -c.horizon:], batch["init_pos"], c.action_frame, c.relative_scale)
         x, sigma = self.diffusion.add_noise(target, generator)
         return self.diffusion.loss(self.denoise(x, sigma, state), target, sigma).mean()
 
@@ -66,5 +67,5 @@ class BESOPolicy(Policy):
         conds = conditions_by_level(self.net, levels, c_noise, state)
         x = self.diffusion.sample(lambda x, sigma: self.denoise(x, sigma, state, conds.get(sigma[0].item())),
                                   (state.shape[0], c.horizon, c.action_dim), state, generator)
-        chunk = x[:, -c.t_pred:]
+        chunk = from_frame(x[:, -c.t_pred:], init_pos, c.action_frame, c.relative_scale)
         return chunk if times is None else interpolate_linear(chunk, init_pos, c.dt, times.to(chunk))

@@ -17,7 +17,7 @@ from mpdiff.nets.conditions import Cond, conditions_by_level
 from mpdiff.nets.encoders import make_encoder
 from mpdiff.nets.transformer import CausalTransformer, TransformerConfig
 from mpdiff.nets.unet1d import ConditionalUnet1D, UNetConfig
-from mpdiff.policies.base import OptimConfig, Policy, PolicyConfig, interpolate_linear
+from mpdiff.policies.base import OptimConfig, Policy, PolicyConfig, from_frame, interpolate_linear, to_frame
 
 SAMPLERS = ("ddpm", "ddim")
 
@@ -83,7 +83,8 @@ class DiffusionPolicy(Policy):
         return lambda x, t: self.eps(x, t, state, conds.get(t[0].item()))
 
     def _loss(self, batch: dict[str, Tensor], state: Tensor, generator: torch.Generator | None) -> Tensor:
-        target = batch["action"][:, -self.config.horizon:]
+        c = self.config
+        target = to_frame(batch["action"][:, -c.horizon:], batch["init_pos"], c.action_frame, c.relative_scale)
         t = torch.randint(0, self.schedule.num_train_steps, (target.shape[0],), generator=generator,
                           device=target.device)
         noise = self._noise(target.shape, target, generator)
@@ -97,7 +98,7 @@ class DiffusionPolicy(Policy):
         sampler = sample_ddpm if d.sampler == "ddpm" else sample_ddim
         x = sampler(self._eps_model(state), x, self.schedule, d.num_steps, clip_sample=d.clip_sample,
                     generator=generator)
-        chunk = x[:, -c.t_pred:]
+        chunk = from_frame(x[:, -c.t_pred:], init_pos, c.action_frame, c.relative_scale)
         return chunk if times is None else interpolate_linear(chunk, init_pos, c.dt, times.to(chunk))
 
 

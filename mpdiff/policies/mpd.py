@@ -78,6 +78,8 @@ class MPDConfig(PolicyConfig):
             raise ValueError(f"readout must be 'last' or 'flat', got {self.readout!r}")
         if self.precond not in PRECONDS:
             raise ValueError(f"precond must be one of {sorted(PRECONDS)}, got {self.precond!r}")
+        if self.action_frame != "absolute":
+            raise ValueError("action_frame: MPD's ProDMP starts at the current action already; only 'absolute'")
         if self.loss_weighting not in LOSS_WEIGHTINGS:
             raise ValueError(f"loss_weighting must be one of {LOSS_WEIGHTINGS}, got {self.loss_weighting!r}")
         if self.predict_past:
