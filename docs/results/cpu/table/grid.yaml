@@ -4,6 +4,7 @@ tasks:
 - rt
 - oa
 - glt
+- ll
 policies:
 - mpd
 - beso
