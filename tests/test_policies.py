@@ -405,7 +405,7 @@ def test_the_functional_inference_block_equals_the_module_block(name: str, monke
 
 
 @pytest.mark.parametrize("name", ["beso", "dp_t", "dp_c"])
-def test_relative_action_frame_moves_the_chunk_with_the_current_action(name: str) -> None:
+def test_relative_action_frames_move_the_chunk_with_the_current_action(name: str) -> None:
     # action_frame "relative": the network denoises (a - a_{t-1}) * relative_scale, so with the observations and
     # the noise fixed, shifting a_{t-1} shifts the whole chunk by as much; in the absolute frame it does not move.
     obs, vel = torch.randn(3, 3, 2), torch.zeros(3, 2)
@@ -418,13 +418,28 @@ def test_relative_action_frame_moves_the_chunk_with_the_current_action(name: str
         b = policy.predict(obs, pos + shift, vel, generator=torch.Generator().manual_seed(1))
         expected = shift.expand_as(a) if moves else torch.zeros_like(a)
         torch.testing.assert_close(b - a, expected, atol=1e-5, rtol=0)
-    # the training target: (a - a_{t-1}) * 3 exactly, so a batch whose actions all equal a_{t-1} has target 0
-    from mpdiff.policies.base import from_frame, to_frame
-    action = torch.randn(2, 5, 2)
-    rel = to_frame(action, action[:, 1], "relative", 3.0)
-    torch.testing.assert_close(rel[:, 1], torch.zeros(2, 2))
-    torch.testing.assert_close(rel, (action - action[:, 1:2]) * 3.0)
-    torch.testing.assert_close(from_frame(rel, action[:, 1], "relative", 3.0), action)
+    # "velocity": the chunk carries on at v_{t-1}, so adding dv to it moves step k (at k dt) by dv k dt
+    torch.manual_seed(0)
+    policy = mpdiff.make_policy(name, obs_dim=2, action_dim=2, preset="tiny",
+                                overrides=over | {"action_frame": "velocity"}).eval()
+    dv = torch.tensor([0.5, -1.0])
+    a = policy.predict(obs, pos, vel, generator=torch.Generator().manual_seed(1))
+    b = policy.predict(obs, pos, vel + dv, generator=torch.Generator().manual_seed(1))
+    steps = torch.arange(1, a.shape[1] + 1, dtype=a.dtype)[None, :, None] * policy.config.dt
+    torch.testing.assert_close(b - a, dv * steps.expand_as(a), atol=1e-5, rtol=0)
+    # the training target: (a - a_{t-1}) * 3 exactly, so a batch whose actions all equal a_{t-1} has target 0;
+    # with the velocity, a chunk on the line a_{t-1} + v t (past steps included) has target 0
+    from mpdiff.policies.base import frame_origin, from_frame, to_frame
+    action, p0, v0 = torch.randn(2, 5, 2), torch.randn(2, 2), torch.randn(2, 2)
+    origin = frame_origin(p0, v0, "relative", 5, 3, 0.1)
+    rel = to_frame(action, origin, "relative", 3.0)
+    torch.testing.assert_close(rel, (action - p0[:, None]) * 3.0)
+    torch.testing.assert_close(from_frame(rel, origin, "relative", 3.0), action)
+    times = 0.1 * torch.tensor([-1.0, 0.0, 1.0, 2.0, 3.0])  # horizon 5 = 2 past steps + t_pred 3
+    line = p0[:, None] + v0[:, None] * times[None, :, None]
+    origin = frame_origin(p0, v0, "velocity", 5, 3, 0.1)
+    torch.testing.assert_close(to_frame(line, origin, "velocity", 3.0), torch.zeros(2, 5, 2))
+    torch.testing.assert_close(from_frame(to_frame(action, origin, "velocity", 3.0), origin, "velocity", 3.0), action)
     with pytest.raises(ValueError, match="action_frame"):
         mpdiff.make_policy(name, obs_dim=2, action_dim=2, preset="tiny", overrides={"action_frame": "ego"})
     with pytest.raises(ValueError, match="action_frame"):

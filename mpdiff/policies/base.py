@@ -27,7 +27,7 @@ from mpdiff.data.images import ImageConfig, center_crop, random_crop
 from mpdiff.nets.groups import decay_groups
 
 BATCH_KEYS = ("obs", "action", "init_pos", "init_vel")
-ACTION_FRAMES = ("absolute", "relative")
+ACTION_FRAMES = ("absolute", "relative", "velocity")
 
 
 @dataclass(frozen=True)
@@ -71,7 +71,8 @@ class PolicyConfig:
     # differences (DP-C's U-Net always reads the flattened history)
     action_frame: str = "absolute"  # raw-action policies: denoise the chunk as it is, or "relative": its offsets
     # from the current action a_{t-1}, times relative_scale, so that every chunk starts near 0 (MPD's ProDMP
-    # starts at a_{t-1} by construction)
+    # starts at a_{t-1} by construction), or "velocity": its offsets from a_{t-1} + v_{t-1} t, the current
+    # action carried on at its current velocity (MPD's ProDMP also starts with v_{t-1})
     relative_scale: float = 1.0
     optim: OptimConfig = field(default_factory=OptimConfig)
     images: ImageConfig = field(default_factory=ImageConfig)  # cameras; none: state only
@@ -117,15 +118,26 @@ def dense_times(t_pred: int, dt: float, dt_out: float) -> Tensor:
     return dt_out * torch.arange(1, count + 1, dtype=torch.float64)
 
 
-def to_frame(action: Tensor, init_pos: Tensor, frame: str, scale: float) -> Tensor:
-    """The chunk (B, H, D) in the frame the network denoises: as it is, or (action - init_pos) * scale with
-    init_pos (B, D) the current action a_{t-1}."""
-    return action if frame == "absolute" else (action - init_pos[:, None]) * scale
+def frame_origin(init_pos: Tensor, init_vel: Tensor, frame: str, horizon: int, t_pred: int, dt: float) -> Tensor:
+    """The (B, H, D) chunk that `to_frame` subtracts: a_{t-1} for "relative", a_{t-1} + v_{t-1} t for
+    "velocity", with t the time of each of the H = horizon steps after a_{t-1} (the last t_pred are dt, ...,
+    t_pred dt; past steps before them, 0 and below). init_pos, init_vel (B, D); "absolute" has no origin."""
+    origin = init_pos[:, None].expand(-1, horizon, -1)
+    if frame == "velocity":
+        steps = torch.arange(horizon, dtype=init_pos.dtype, device=init_pos.device) - (horizon - t_pred) + 1
+        origin = origin + init_vel[:, None] * (dt * steps)[None, :, None]
+    return origin
 
 
-def from_frame(x: Tensor, init_pos: Tensor, frame: str, scale: float) -> Tensor:
+def to_frame(action: Tensor, origin: Tensor | None, frame: str, scale: float) -> Tensor:
+    """The chunk (B, H, D) in the frame the network denoises: as it is ("absolute"), or (action - origin) *
+    scale with origin (B, H, D) from `frame_origin`."""
+    return action if frame == "absolute" else (action - origin) * scale
+
+
+def from_frame(x: Tensor, origin: Tensor | None, frame: str, scale: float) -> Tensor:
     """The inverse of `to_frame`: (B, H, D) actions."""
-    return x if frame == "absolute" else init_pos[:, None] + x / scale
+    return x if frame == "absolute" else origin + x / scale
 
 
 def interpolate_linear(chunk: Tensor, init_pos: Tensor, dt: float, times: Tensor) -> Tensor:
