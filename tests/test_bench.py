@@ -26,7 +26,8 @@ def fake_run(root: Path, task: str, policy: str, n: int | None, seed: int, resul
         name = f"eval/sweep-{checkpoint}-5000-{episodes}.json"
         (run / name).write_text(json.dumps({
             "successes": successes, "episodes": episodes, "reset_seed": 5000, "t_act": 6, "control_hz": None,
-            "relative_to_demos": {"path_length": 1.0 + seed}, "machine": {"cpu": cpu, "torch_threads": 1},
+            "relative_to_demos": {"path_length": 1.0 + seed, "instrument_energy": 1.0 + seed},
+            "machine": {"cpu": cpu, "torch_threads": 1},
             "latency_ms": {"median_ms": latency + seed, "p95_ms": 2 * latency}}))
         record["results"][checkpoint] = {"file": name}
     (run / "sweep.json").write_text(json.dumps(record))
@@ -50,6 +51,8 @@ def test_a_sweep_report_pools_seeds_ranks_policies_and_plots_data_efficiency(tmp
     # MPD 15/20 [53-89 %] against DP-C 10/20 [30-70 %]: the intervals overlap, a tie; RT has no baseline
     assert "btm: mpd ties against dp_c (+25.0 points)" in text and "rt: mpd" not in text
     assert "(bench/report/table1_best.md)" in text
+    # the motion line: relative energy 1 + seed, so MPD's mean over seeds 0-1 is 1.5x, DP-C's 1.5x, BESO's 1x
+    assert "btm: mpd 1.50x, the others 1.00-1.50x" in text and "rt: mpd" not in text
     rows = {(r["task"], r["policy"]): r for r in csv.DictReader((out / "table1_best.csv").open())}
     mpd = rows["btm", "mpd"]  # the nall runs only: the data-efficiency runs are not Table I's
     assert int(mpd["seeds"]) == 2 and int(mpd["successes"]) == 15 and int(mpd["episodes"]) == 20
