@@ -256,6 +256,18 @@ class Policy(nn.Module):
             frames[key] = random_crop(x, crop, generator) if self.training else center_crop(x, crop)
         return self.encoder(obs, frames)
 
+    def chunk_to_frame(self, action: Tensor, init_pos: Tensor, init_vel: Tensor) -> Tensor:
+        """The (B, H, D) chunk in the frame the network denoises (config.action_frame; `to_frame`)."""
+        c = self.config
+        origin = frame_origin(init_pos, init_vel, c.action_frame, action.shape[1], c.t_pred, c.dt)
+        return to_frame(action, origin, c.action_frame, c.relative_scale)
+
+    def chunk_from_frame(self, x: Tensor, init_pos: Tensor, init_vel: Tensor) -> Tensor:
+        """The inverse of `chunk_to_frame`: (B, H, D) actions."""
+        c = self.config
+        origin = frame_origin(init_pos, init_vel, c.action_frame, x.shape[1], c.t_pred, c.dt)
+        return from_frame(x, origin, c.action_frame, c.relative_scale)
+
     def param_groups(self) -> list[dict]:
         """AdamW groups: the model's decay rule (nets/groups.py) at optim.weight_decay, the encoder's at
         optim.encoder_weight_decay."""

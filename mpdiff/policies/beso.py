@@ -15,15 +15,7 @@ from mpdiff.diffusion.score import LOSS_WEIGHTINGS, DiffusionConfig, ScoreDiffus
 from mpdiff.nets.conditions import Cond, conditions_by_level
 from mpdiff.nets.encoders import make_encoder
 from mpdiff.nets.transformer import CausalTransformer, TransformerConfig
-from mpdiff.policies.base import (
-    OptimConfig,
-    Policy,
-    PolicyConfig,
-    frame_origin,
-    from_frame,
-    interpolate_linear,
-    to_frame,
-)
+from mpdiff.policies.base import OptimConfig, Policy, PolicyConfig, interpolate_linear
 
 
 @dataclass(frozen=True)
@@ -64,8 +56,7 @@ class BESOPolicy(Policy):
 
     def _loss(self, batch: dict[str, Tensor], state: Tensor, generator: torch.Generator | None) -> Tensor:
         c = self.config
-        origin = frame_origin(batch["init_pos"], batch["init_vel"], c.action_frame, c.horizon, c.t_pred, c.dt)
-        target = to_frame(batch["action"][:, -c.horizon:], origin, c.action_frame, c.relative_scale)
+        target = self.chunk_to_frame(batch["action"][:, -c.horizon:], batch["init_pos"], batch["init_vel"])
         x, sigma = self.diffusion.add_noise(target, generator)
         return self.diffusion.loss(self.denoise(x, sigma, state), target, sigma).mean()
 
@@ -76,6 +67,5 @@ class BESOPolicy(Policy):
         conds = conditions_by_level(self.net, levels, c_noise, state)
         x = self.diffusion.sample(lambda x, sigma: self.denoise(x, sigma, state, conds.get(sigma[0].item())),
                                   (state.shape[0], c.horizon, c.action_dim), state, generator)
-        origin = frame_origin(init_pos, init_vel, c.action_frame, c.horizon, c.t_pred, c.dt)
-        chunk = from_frame(x, origin, c.action_frame, c.relative_scale)[:, -c.t_pred:]
+        chunk = self.chunk_from_frame(x, init_pos, init_vel)[:, -c.t_pred:]
         return chunk if times is None else interpolate_linear(chunk, init_pos, c.dt, times.to(chunk))

@@ -17,15 +17,7 @@ from mpdiff.nets.conditions import Cond, conditions_by_level
 from mpdiff.nets.encoders import make_encoder
 from mpdiff.nets.transformer import CausalTransformer, TransformerConfig
 from mpdiff.nets.unet1d import ConditionalUnet1D, UNetConfig
-from mpdiff.policies.base import (
-    OptimConfig,
-    Policy,
-    PolicyConfig,
-    frame_origin,
-    from_frame,
-    interpolate_linear,
-    to_frame,
-)
+from mpdiff.policies.base import OptimConfig, Policy, PolicyConfig, interpolate_linear
 
 SAMPLERS = ("ddpm", "ddim")
 
@@ -92,8 +84,7 @@ class DiffusionPolicy(Policy):
 
     def _loss(self, batch: dict[str, Tensor], state: Tensor, generator: torch.Generator | None) -> Tensor:
         c = self.config
-        origin = frame_origin(batch["init_pos"], batch["init_vel"], c.action_frame, c.horizon, c.t_pred, c.dt)
-        target = to_frame(batch["action"][:, -c.horizon:], origin, c.action_frame, c.relative_scale)
+        target = self.chunk_to_frame(batch["action"][:, -c.horizon:], batch["init_pos"], batch["init_vel"])
         t = torch.randint(0, self.schedule.num_train_steps, (target.shape[0],), generator=generator,
                           device=target.device)
         noise = self._noise(target.shape, target, generator)
@@ -107,8 +98,7 @@ class DiffusionPolicy(Policy):
         sampler = sample_ddpm if d.sampler == "ddpm" else sample_ddim
         x = sampler(self._eps_model(state), x, self.schedule, d.num_steps, clip_sample=d.clip_sample,
                     generator=generator)
-        origin = frame_origin(init_pos, init_vel, c.action_frame, c.horizon, c.t_pred, c.dt)
-        chunk = from_frame(x, origin, c.action_frame, c.relative_scale)[:, -c.t_pred:]
+        chunk = self.chunk_from_frame(x, init_pos, init_vel)[:, -c.t_pred:]
         return chunk if times is None else interpolate_linear(chunk, init_pos, c.dt, times.to(chunk))
 
 
