@@ -118,10 +118,13 @@ def dense_times(t_pred: int, dt: float, dt_out: float) -> Tensor:
     return dt_out * torch.arange(1, count + 1, dtype=torch.float64)
 
 
-def frame_origin(init_pos: Tensor, init_vel: Tensor, frame: str, horizon: int, t_pred: int, dt: float) -> Tensor:
+def frame_origin(init_pos: Tensor, init_vel: Tensor, frame: str, horizon: int, t_pred: int,
+                 dt: float) -> Tensor | None:
     """The (B, H, D) chunk that `to_frame` subtracts: a_{t-1} for "relative", a_{t-1} + v_{t-1} t for
     "velocity", with t the time of each of the H = horizon steps after a_{t-1} (the last t_pred are dt, ...,
-    t_pred dt; past steps before them, 0 and below). init_pos, init_vel (B, D); "absolute" has no origin."""
+    t_pred dt; past steps before them, 0 and below). init_pos, init_vel (B, D); None for "absolute"."""
+    if frame == "absolute":
+        return None
     origin = init_pos[:, None].expand(-1, horizon, -1)
     if frame == "velocity":
         steps = torch.arange(horizon, dtype=init_pos.dtype, device=init_pos.device) - (horizon - t_pred) + 1
