@@ -275,6 +275,10 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
                     help="with --controller: let every policy call take MS milliseconds of simulated time instead of"
                          " its real duration, so that the result does not depend on this machine's speed or load"
                          " (0: plans take over at once)")
+    ev.add_argument("--ensemble-m", type=float, default=None, metavar="M",
+                    help="with --controller: the baselines' overlapping chunks averaged with ACT's temporal"
+                         " ensembling, weights exp(-M i), i = 0 the oldest (ACT: 0.01; with --t-act 1 every step"
+                         " re-plans, as ACT); MPD's plans are not averaged. Default: each chunk alone")
     ev.add_argument("--latency-calls", type=_positive_int, default=200, metavar="N",
                     help="batch-1 agent.act calls timed for the latency figure")
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -649,7 +653,7 @@ def _cmd_eval(args: argparse.Namespace, extra: list[str]) -> int:
     cfg = RolloutConfig(task=args.task, episodes=args.episodes, seed=args.seed, reset_seed=args.reset_seed,
                         workers=args.workers, t_act=args.t_act, control_hz=args.control_hz, videos=args.video,
                         timeout_s=args.timeout, controller=args.controller,
-                        latency_s=None if args.latency is None else args.latency / 1000)
+                        latency_s=None if args.latency is None else args.latency / 1000, ensemble_m=args.ensemble_m)
     result = evaluate(args.run, cfg, args.out, checkpoint=args.checkpoint, device=resolve_device(args.device),
                       progress=not args.no_progress, force=args.force, latency_calls=args.latency_calls)
     print(format_result(result))

@@ -163,6 +163,34 @@ def test_a_rollout_through_the_controller_with_a_simulated_latency_switches_that
         RolloutConfig(task="btm", latency_s=0.2)  # without --controller
 
 
+def test_a_rollout_through_the_controller_can_ensemble_the_baselines_chunks(monkeypatch) -> None:  # noqa: ANN001
+    """`mpdiff eval --controller --ensemble-m M --t-act 1`: a baseline re-plans every step and executes the average of
+    the chunks that cover each step (ACT), so from the second plan on the stream follows an EnsemblePlan of several
+    chunks; the option needs the controller."""
+    from envfactories import short_env
+
+    import mpdiff.deploy
+    from mpdiff.eval.rollout import RolloutConfig, rollout
+
+    members = []  # how many chunks the stream averaged after each plan took over
+
+    class Recording(mpdiff.deploy.Controller):
+        def replan(self, now: float | None = None, latency_s: float | None = None) -> None:
+            super().replan(now, latency_s)
+            plan = self.stream.plan  # the one followed now (a new plan waits for its start)
+            members.append(len(plan.plans) if isinstance(plan, mpdiff.deploy.EnsemblePlan) else 0)
+
+    monkeypatch.setattr(mpdiff.deploy, "Controller", Recording)
+    a = btm_agent()
+    a.policy = mpdiff.make_policy("dp_t", obs_dim=2, action_dim=4, preset="tiny").eval()
+    cfg = RolloutConfig(task="btm", episodes=1, workers=1, t_act=1, controller=True, latency_s=0.0, ensemble_m=0.01)
+    (ep,) = rollout(a, cfg, progress=False, make_env=short_env)
+    assert ep.failure is None and ep.chunks >= 3
+    assert max(members) >= 3  # several overlapping chunks averaged (none: 0 throughout)
+    with pytest.raises(mpdiff.errors.InputError, match="--ensemble-m"):
+        RolloutConfig(task="btm", ensemble_m=0.01)  # without --controller
+
+
 def test_temporal_ensembling_averages_the_chunks_that_cover_a_time() -> None:
     from mpdiff.deploy import EnsemblePlan, LinearPlan
 

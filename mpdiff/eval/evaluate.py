@@ -221,7 +221,7 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
         "checkpoint": checkpoint, "training_steps": agent.step, "demos": demos, "seed": cfg.seed,
         "reset_seed": cfg.reset_seed, "episodes": len(records), "workers": cfg.workers, "t_act": t_act,
         "control_hz": cfg.control_hz, "controller": cfg.controller,
-        "controller_latency_s": cfg.latency_s,
+        "controller_latency_s": cfg.latency_s, "ensemble_m": cfg.ensemble_m,
         "late_plans": sum(r["late_plans"] for r in records),
         "git_commit": commit, "git_dirty": dirty, "machine": machine_info(agent.device),
         "success_rate": rate, "success_interval": [low, high], "successes": successes,

@@ -46,6 +46,7 @@ class RolloutConfig:
     timeout_s: float = 120.0  # a worker silent this long for one chunk is restarted, its episode failed
     controller: bool = False  # execute through mpdiff.deploy.Controller on a simulated clock (see _Loop)
     latency_s: float | None = None  # with the controller: simulate this inference time (None: each call's real one)
+    ensemble_m: float | None = None  # with the controller: the baselines' chunks averaged (ACT's temporal ensembling)
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -58,6 +59,8 @@ class RolloutConfig:
             raise InputError(f"--video: must be >= 0, got {self.videos}")
         if self.latency_s is not None and (not self.controller or self.latency_s < 0):
             raise InputError(f"--latency: needs --controller and must be >= 0, got {self.latency_s * 1000:g} ms")
+        if self.ensemble_m is not None and (not self.controller or self.ensemble_m < 0):
+            raise InputError(f"--ensemble-m: needs --controller and must be >= 0, got {self.ensemble_m:g}")
 
 
 @dataclass
@@ -232,7 +235,7 @@ class _Loop:
                 from mpdiff.deploy import Controller
 
                 slot.controller = Controller(self.agent, start_pos=start, seed=self.cfg.seed + slot.episode.index,
-                                             latency_s=self.cfg.latency_s or 0.0)
+                                             latency_s=self.cfg.latency_s or 0.0, ensemble_m=self.cfg.ensemble_m)
                 slot.controller.observe(self._observation(obs, frame), 0.0)
             if self.per_step is not None:
                 slot.episode.stream.append(np.asarray(start, np.float64)[None])
