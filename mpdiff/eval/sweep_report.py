@@ -295,7 +295,7 @@ def data_efficiency_figure(curves: dict[str, dict[str, dict[int, Cell]]], path: 
         ax.grid(alpha=0.3)
         ax.set_title(task)
         ax.legend(fontsize=8)
-    fig.suptitle("Success over the number of demonstrations (mean and std over seeds)")
+    fig.suptitle("Success over the number of demonstrations\n(mean and std over seeds)", fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
