@@ -29,8 +29,8 @@ import json
 import os
 import platform
 import shutil
+import signal
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -300,11 +300,20 @@ def run_local(specs: list[RunSpec], max_parallel: int) -> list[dict]:
     if max_parallel == 1:
         return [_print(run_guarded(s)) for s in specs]
     records = []
-    with ProcessPoolExecutor(max_parallel, mp_context=mp.get_context("spawn")) as pool:
-        futures = [pool.submit(run_guarded, s) for s in specs]
-        for future in as_completed(futures):
-            records.append(_print(future.result()))
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        # A Pool, not a ProcessPoolExecutor: leaving its block terminates the workers, so that a sweep stopped by
+        # a signal stops its runs too (they resume from their checkpoints) instead of leaving them to go on alone.
+        with mp.get_context("spawn").Pool(max_parallel) as pool:
+            for record in pool.imap_unordered(run_guarded, specs):
+                records.append(_print(record))
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     return records
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
 
 
 def run_ray(specs: list[RunSpec], address: str | None, max_parallel: int) -> list[dict]:

@@ -143,6 +143,32 @@ def test_a_sweep_killed_and_restarted_gives_the_uninterrupted_results(reference,
 
 
 @needs_oa
+def test_a_sweep_stopped_by_sigterm_stops_its_parallel_runs(tmp_path: Path) -> None:
+    """`kill` of a sweep with a pool of two: its workers end with it, none goes on to train alone."""
+    grid = write_grid(tmp_path / "grid.yaml", overrides="{train.steps: 2000, train.checkpoint_every: 10, "
+                      "train.val_every: 0, train.eval_every: 0}")
+    out = tmp_path / "sweep"
+    cmd = [sys.executable, "-m", "mpdiff.cli", "sweep", str(grid), "--out", str(out), "--max-parallel", "2",
+           "--threads", "1", "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and len(list(out.glob("*/*/*/*/checkpoints/last/state.json"))) < 2:
+        time.sleep(0.05)
+    assert len(list(out.glob("*/*/*/*/checkpoints/last/state.json"))) >= 2  # two runs training side by side
+    proc.send_signal(signal.SIGTERM)  # the sweep's process alone, as `kill PID` does
+    proc.wait(timeout=60)
+    deadline = time.time() + 30
+    try:
+        while time.time() < deadline:
+            os.killpg(proc.pid, 0)  # raises once no process of the sweep's group is left
+            time.sleep(0.1)
+        os.killpg(proc.pid, signal.SIGKILL)
+        pytest.fail("processes of the sweep outlived it")
+    except ProcessLookupError:
+        pass
+
+
+@needs_oa
 @shares_reference
 def test_the_ray_backend_gives_the_local_results(reference, tmp_path: Path) -> None:
     pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'mpdiff[ray]')")
