@@ -524,6 +524,10 @@ def _split_overrides(extra: list[str]) -> dict:
     return overrides
 
 
+def _train_run_dir(args: argparse.Namespace) -> Path:
+    return Path(args.resume or args.out or f"runs/{args.task or Path(args.data).name}-{args.policy}")
+
+
 def _cmd_train(args: argparse.Namespace, extra: list[str]) -> int:
     from mpdiff.config import to_dict
     from mpdiff.data.formats import parse_map
@@ -533,7 +537,7 @@ def _cmd_train(args: argparse.Namespace, extra: list[str]) -> int:
     overrides = _split_overrides(extra)
     device = resolve_device(args.device)
     if args.resume:
-        run_dir = Path(args.resume)
+        run_dir = _train_run_dir(args)
         if args.data or overrides or args.format or args.map or args.filter:
             raise InputError("--resume: continues with the run's saved config; drop --data, its options and overrides")
         cfg, demos = load_run_config(run_dir), None
@@ -544,7 +548,7 @@ def _cmd_train(args: argparse.Namespace, extra: list[str]) -> int:
         cfg, demos = resolve_config(args.data, args.policy, args.preset, args.task, args.num_demos,
                                     overrides | train_over, steps=args.steps, seed=args.seed, obs=args.obs,
                                     data_format=args.format, mapping=parse_map(args.map), data_filter=args.filter)
-        run_dir = Path(args.out or f"runs/{args.task or Path(args.data).name}-{args.policy}")
+        run_dir = _train_run_dir(args)
         if (run_dir / "config.json").exists():
             raise InputError(f"--out: {run_dir} already holds a run; use --resume {run_dir} or another --out")
     print(json.dumps({"run_dir": str(run_dir), "device": str(device), **to_dict(cfg)}, indent=1), flush=True)
@@ -807,8 +811,10 @@ COMMANDS = {"latency": _cmd_latency, "train": _cmd_train, "info": _cmd_info, "co
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the `mpdiff` script: 0 success, 2 bad input or usage (one line on stderr), 1 a bug."""
+    """Entry point of the `mpdiff` script: 0 success, 2 bad input or usage (one line on stderr), 1 a bug,
+    130 interrupted (Ctrl-C or SIGTERM; one line on stderr)."""
     parser = _build_parser()
+    args = None
     try:
         args, extra = parser.parse_known_args(argv)
         if args.command is None:
@@ -824,6 +830,19 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as e:
         print(f"mpdiff: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C, or `kill` of a sweep (its SIGTERM handler raises this)
+        print(f"mpdiff: interrupted{_how_to_go_on(args)}", file=sys.stderr)
+        return 130
+
+
+def _how_to_go_on(args: argparse.Namespace | None) -> str:
+    """What carries an interrupted command on, for its one-line message."""
+    command = getattr(args, "command", None)
+    if command == "train" and (args.resume or args.out or args.data):
+        return f"; `mpdiff train --resume {_train_run_dir(args)}` goes on from its last checkpoint"
+    if command in ("sweep", "bench", "distill"):
+        return "; the same command goes on from the last checkpoints"
+    return ""
 
 
 if __name__ == "__main__":

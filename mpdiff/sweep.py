@@ -297,16 +297,20 @@ def run_local(specs: list[RunSpec], max_parallel: int) -> list[dict]:
     """Each run in a process of a pool of `max_parallel` (spawned, so that no torch state is shared)."""
     import multiprocessing as mp
 
-    if max_parallel == 1:
-        return [_print(run_guarded(s)) for s in specs]
     records = []
-    previous = signal.signal(signal.SIGTERM, _interrupt)
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # `kill` stops a sweep as Ctrl-C does
     try:
-        # A Pool, not a ProcessPoolExecutor: leaving its block terminates the workers, so that a sweep stopped by
-        # a signal stops its runs too (they resume from their checkpoints) instead of leaving them to go on alone.
-        with mp.get_context("spawn").Pool(max_parallel) as pool:
+        if max_parallel == 1:
+            return [_print(run_guarded(s)) for s in specs]
+        # A Pool, not a ProcessPoolExecutor: terminating it stops the workers, so that a sweep stopped by a signal
+        # stops its runs too (they resume from their checkpoints) instead of leaving them to go on alone.
+        pool = mp.get_context("spawn").Pool(max_parallel, initializer=_quiet_worker)
+        try:
             for record in pool.imap_unordered(run_guarded, specs):
                 records.append(_print(record))
+        finally:
+            pool.terminate()
+            pool.join()
     finally:
         signal.signal(signal.SIGTERM, previous)
     return records
@@ -314,6 +318,17 @@ def run_local(specs: list[RunSpec], max_parallel: int) -> list[dict]:
 
 def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
+
+
+def _quiet_worker() -> None:
+    """A pool worker leaves Ctrl-C to the sweep, and ends on the pool's SIGTERM as a normal exit would (no
+    traceback, its semaphores released, where a plain SIGTERM leaves Python warning of leaked ones)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _exit_130)
+
+
+def _exit_130(signum: int, frame: object) -> None:
+    raise SystemExit(130)
 
 
 def run_ray(specs: list[RunSpec], address: str | None, max_parallel: int) -> list[dict]:

@@ -100,6 +100,29 @@ def test_train_overrides_top_level_policy_fields(tmp_path, capsys) -> None:
     assert main([*base, "--t_pred", "--out", str(tmp_path / "bad")]) == 2  # no value
 
 
+@needs_oa
+def test_an_interrupted_training_exits_130_saying_how_to_resume(tmp_path) -> None:
+    import signal
+    import time
+
+    from paths import OA
+
+    run = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "mpdiff.cli", "train", "--data", str(OA), "--task", "oa",
+                             "--policy", "mpd", "--preset", "tiny", "--steps", "100000", "--checkpoint-every", "5",
+                             "--no-progress", "--device", "cpu", "--out", str(run)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and not (run / "checkpoints" / "last").is_dir():
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)  # Ctrl-C
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert err.splitlines()[-1] == f"mpdiff: interrupted; `mpdiff train --resume {run}` goes on from its last " \
+                                   "checkpoint", err
+    assert (run / "checkpoints" / "last").is_dir()
+
+
 def test_every_computing_command_takes_threads_and_sets_them_before_torch(monkeypatch) -> None:
     import os
 

@@ -127,7 +127,7 @@ def test_a_sweep_killed_and_restarted_gives_the_uninterrupted_results(reference,
     grid, expected = reference
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "mpdiff.cli", "sweep", str(grid), "--out", str(out), *SERIAL]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
     second = out / "oa" / "mpd" / "n8" / "seed1"
     deadline = time.time() + 300
     while time.time() < deadline and not (second / "checkpoints" / "last" / "state.json").exists():
@@ -143,20 +143,28 @@ def test_a_sweep_killed_and_restarted_gives_the_uninterrupted_results(reference,
 
 
 @needs_oa
-def test_a_sweep_stopped_by_sigterm_stops_its_parallel_runs(tmp_path: Path) -> None:
-    """`kill` of a sweep with a pool of two: its workers end with it, none goes on to train alone."""
+@pytest.mark.parametrize("how", ["kill", "ctrl-c"])
+def test_a_stopped_sweep_stops_its_parallel_runs(how: str, tmp_path: Path) -> None:
+    """`kill` of a sweep with a pool of two, or Ctrl-C in its terminal: its workers end with it, none goes on to
+    train alone, and it says in one line how to go on."""
     grid = write_grid(tmp_path / "grid.yaml", overrides="{train.steps: 2000, train.checkpoint_every: 10, "
                       "train.val_every: 0, train.eval_every: 0}")
     out = tmp_path / "sweep"
     cmd = [sys.executable, "-m", "mpdiff.cli", "sweep", str(grid), "--out", str(out), "--max-parallel", "2",
            "--threads", "1", "--no-progress"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
     deadline = time.time() + 300
     while time.time() < deadline and len(list(out.glob("*/*/*/*/checkpoints/last/state.json"))) < 2:
         time.sleep(0.05)
     assert len(list(out.glob("*/*/*/*/checkpoints/last/state.json"))) >= 2  # two runs training side by side
-    proc.send_signal(signal.SIGTERM)  # the sweep's process alone, as `kill PID` does
-    proc.wait(timeout=60)
+    if how == "kill":
+        proc.send_signal(signal.SIGTERM)  # the sweep's process alone, as `kill PID` does
+    else:
+        os.killpg(proc.pid, signal.SIGINT)  # the whole foreground group, as a terminal's Ctrl-C does
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert err.splitlines()[-1] == "mpdiff: interrupted; the same command goes on from the last checkpoints", err
+    assert "Traceback" not in err
     deadline = time.time() + 30
     try:
         while time.time() < deadline:
