@@ -4,6 +4,7 @@ tasks:
 policies:
 - mpd
 - dp_t
+- beso
 seeds:
 - 0
 num_demos:
