@@ -2,12 +2,12 @@
 simulated clock while the observations of recorded demonstrations arrive at the task's rate.
 
     OMP_NUM_THREADS=1 python benchmarks/controller.py RUN [RUN ...] --data DIR [--demos 5] [--rate 1000]
-        [--ensemble-m 0.01] [--plot FILE.png]
+        [--ensemble-m 0.01] [--checkpoint last|best] [--track OBS_KEY] [--plot FILE.png]
 
 Every plan takes as long as its policy call really took (timed here, one thread), so a slow policy misses its
 switch time; the stream is sampled at --rate. Prints per run: joins, deadline misses, the largest position and
 velocity jumps at a join (normalised action units, and per second), and the mean |jerk| of the stream (third
-finite difference, normalised units per s^3) at the joins (within 5 ms) and elsewhere. Open loop: the
+finite difference, normalised units per s^3) at the joins (within 5 ms) and elsewhere. Open loop (but see --track): the
 observations are the demonstrations', not the consequences of the setpoints.
 """
 
@@ -25,8 +25,11 @@ from mpdiff.data.demos import load_demos
 from mpdiff.deploy import Controller
 
 
-def stream(run: str, data: str, demos: int, rate: float, ensemble_m: float | None = None) -> dict:
-    agent = mpdiff.load(run, checkpoint="last")
+def stream(run: str, data: str, demos: int, rate: float, ensemble_m: float | None = None,
+           checkpoint: str = "last", track: str | None = None) -> dict:
+    """The stream's joins and jerk over `demos` demonstrations; `track` names an observation that the commanded
+    setpoint replaces from the second control step on (a perfect tracker of the commands)."""
+    agent = mpdiff.load(run, checkpoint=checkpoint)
     c, key = agent.policy.config, agent.spec.action_key
     offset, scale = (getattr(agent.normalizer, name)[key].astype(np.float64) for name in ("offset", "scale"))
     out = {"joins": 0, "misses": 0, "pos_jump": 0.0, "vel_jump": 0.0, "jerk_join": [], "jerk_else": [],
@@ -51,8 +54,10 @@ def stream(run: str, data: str, demos: int, rate: float, ensemble_m: float | Non
         for k in range(steps * per_step):
             t = clock[0] = k / rate
             if k % per_step == 0:
-                ctrl.observe({name: demo.arrays[name][k // per_step] for name in agent.spec.stored_keys
-                              if name != key}, t)
+                obs = {name: demo.arrays[name][k // per_step] for name in agent.spec.stored_keys if name != key}
+                if track and k:
+                    obs[track] = ctrl.setpoint(t)[0].astype(obs[track].dtype)
+                ctrl.observe(obs, t)
                 if (k // per_step) % c.t_act == 0:
                     ctrl.replan()
             positions.append((ctrl.setpoint(t)[0] - offset) / scale)
@@ -81,12 +86,17 @@ def main() -> None:
     parser.add_argument("--rate", type=float, default=1000.0)
     parser.add_argument("--ensemble-m", type=float, default=None, metavar="M",
                         help="the baselines: ACT's temporal ensembling with weights exp(-M i)")
+    parser.add_argument("--track", default=None, metavar="OBS_KEY",
+                        help="replace this observation (one in the action's space, as OA's agent_pos) by the "
+                             "commanded setpoint: a tool that follows its commands exactly, instead of the "
+                             "demonstration's, which open loop lets drift apart from the commands")
+    parser.add_argument("--checkpoint", default="last", help="each run's checkpoint: last, best or a step folder")
     parser.add_argument("--plot", default=None, metavar="FILE.png",
                         help="position and velocity of DoF 0 of each run's first stream, joins marked")
     args = parser.parse_args()
     streams = {}
     for run in args.runs:
-        r = stream(run, args.data, args.demos, args.rate, args.ensemble_m)
+        r = stream(run, args.data, args.demos, args.rate, args.ensemble_m, args.checkpoint, args.track)
         streams[run] = r["first"]
         print(f"{run}: {r['joins']} joins, {r['misses']} late; largest jump at a join: position {r['pos_jump']:.2e},"
               f" velocity {r['vel_jump']:.2e} /s; mean |jerk| near joins {np.mean(r['jerk_join']):.3g}, elsewhere "

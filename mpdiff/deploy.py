@@ -3,19 +3,23 @@ without a jump.
 
 A robot's controller asks for a setpoint every millisecond while the policy needs tens of milliseconds per chunk.
 `Controller.setpoint(t)` answers from the current plan; a planning thread (or the caller, with `replan(now)` on a
-simulated clock) takes the latest observations, picks the switch time t_s = now + the expected inference time,
-reads the commanded state (pos, vel) of the current plan at t_s and asks the policy for a chunk that starts there:
+simulated clock) takes the latest observations (time t_o) and the commanded state then, asks the policy for the
+chunk that starts there, and hands it over at the switch time t_s = now + the expected inference time, in time
+with t_o: what the policy meant for t_o + k dt happens at t_o + k dt, as Diffusion Policy's real-robot runs drop
+the actions that inference made past.
 
-- MPD: the ProDMP starts at (pos, vel) by construction, so position and velocity are continuous at every join.
-  When the plan arrives after t_s (a deadline miss, counted) the same ProDMP parameters are re-decoded from the
-  commanded state at the moment it arrives, so even a late plan joins without a jump.
-- The baselines' chunks (actions at the control rate) are interpolated linearly from the commanded position at
-  the switch time through their actions; their velocity jumps at the joins, and `joins` measures by how much.
-  With `ensemble_m` the overlapping chunks are averaged instead (ACT's temporal ensembling).
+- MPD: the ProDMP starts at t_o; at t_s the ODE's homogeneous solutions take up the difference to the commanded
+  (pos, vel) there, and decay, so position and velocity are continuous at every join while the weights and the
+  goal keep their timing. A plan that arrives after t_s (a deadline miss, counted) is handed over the same way at
+  the moment it arrives, so even a late plan joins without a jump.
+- The baselines' chunks (actions at the control rate, action k due at t_o + (k + 1) dt) are interpolated linearly
+  from the commanded position at the switch time through the actions still ahead; their velocity jumps at the
+  joins, and `joins` measures by how much. With `ensemble_m` the overlapping chunks are averaged instead (ACT's
+  temporal ensembling).
 
 Times are seconds on the controller's clock; positions and velocities are the agent's raw action units (per
-second for velocities). A chunk's action k is aligned to t_s + k dt. The plans and their joins live in a `Stream`;
-behind `mpdiff serve`, `PlanClient` keeps a copy of the server's stream on the robot's side.
+second for velocities). The plans and their joins live in a `Stream`; behind `mpdiff serve`, `PlanClient` keeps
+a copy of the server's stream on the robot's side.
 """
 
 from __future__ import annotations
@@ -53,48 +57,86 @@ class HoldPlan(Plan):
 
 
 class ProDMPPlan(Plan):
-    """An MPD chunk: ProDMP parameters (P,) (normalised units) started at t0 from the raw (pos, vel), decoded at any
-    time through the ProDMP's `table` (exact at its 0.25 ms grid, within 1e-9 between); `offset` and `scale` map
-    the ProDMP's normalised units to raw ones."""
+    """An MPD chunk: its ProDMP parameters (P,) (normalised units) started at `origin` (default t0) from the raw
+    (pos, vel), followed from t0 on; decoded at any time through the ProDMP's `table` (exact at its 0.25 ms grid,
+    within 1e-9 between); `offset` and `scale` map the ProDMP's normalised units to raw ones."""
 
     def __init__(self, prodmp, params: np.ndarray, t0: float, pos: np.ndarray, vel: np.ndarray,  # noqa: ANN001
-                 offset: np.ndarray, scale: np.ndarray) -> None:
-        self.prodmp, self.params, self.t0 = prodmp, np.asarray(params, np.float64), t0
-        self.pos, self.vel = np.asarray(pos, np.float64), np.asarray(vel, np.float64)  # the raw start state
-        self.table = prodmp.table()
+                 offset: np.ndarray, scale: np.ndarray, origin: float | None = None) -> None:
         self.offset, self.scale = np.asarray(offset, np.float64), np.asarray(scale, np.float64)
-        self.horizon = 6 * prodmp.tau  # where the basis is defined; held beyond
+        params, pos, vel = (np.asarray(x, np.float64) for x in (params, pos, vel))
         # z per DoF: [w_1 .. w_N, g, y0, v0] (ProDMP.basis's layout)
-        self.z = np.concatenate([self.params.reshape(prodmp.num_dof, -1), ((pos - self.offset) / self.scale)[:, None],
-                                 (vel / self.scale)[:, None]], axis=1)
+        z = np.concatenate([params.reshape(prodmp.num_dof, -1), ((pos - self.offset) / self.scale)[:, None],
+                            (vel / self.scale)[:, None]], axis=1)
+        self._set(prodmp, z, t0, t0 if origin is None else origin)
 
-    def restarted(self, t: float, pos: np.ndarray, vel: np.ndarray) -> ProDMPPlan:
-        """The same parameters started at t from (pos, vel)."""
-        return ProDMPPlan(self.prodmp, self.params, t, pos, vel, self.offset, self.scale)
+    def _set(self, prodmp, z: np.ndarray, t0: float, origin: float) -> None:  # noqa: ANN001
+        self.prodmp, self.z, self.t0, self.origin = prodmp, z, t0, origin
+        self.table = prodmp.table()
+        self.horizon = 6 * prodmp.tau  # where the basis is defined; held beyond
+
+    @classmethod
+    def from_z(cls, prodmp, z: np.ndarray, t0: float, origin: float, offset: np.ndarray,  # noqa: ANN001
+               scale: np.ndarray) -> ProDMPPlan:
+        """The plan with these coefficients z (D, N + 3), as `plan.z` holds them."""
+        plan = cls.__new__(cls)
+        plan.offset, plan.scale = np.asarray(offset, np.float64), np.asarray(scale, np.float64)
+        plan._set(prodmp, np.asarray(z, np.float64).reshape(prodmp.num_dof, -1), t0, origin)
+        return plan
+
+    def handed_over(self, t: float, pos: np.ndarray, vel: np.ndarray) -> ProDMPPlan:
+        """This plan followed from t on, through the raw (pos, vel) at t: the ODE's homogeneous solutions take up
+        the difference, which then decays, while the forced response (weights, goal) keeps its time from the
+        origin, the observation the policy planned from. Beyond 2 tau after the origin, where that difference
+        would need ill-conditioned amounts of them, the same parameters start afresh at t (origin t)."""
+        s = t - self.origin
+        if s > 2 * self.prodmp.tau:
+            n = self.prodmp.num_basis + 1
+            z = self.z.copy()
+            z[:, n], z[:, n + 1] = (pos - self.offset) / self.scale, vel / self.scale
+            return ProDMPPlan.from_z(self.prodmp, z, t, t, self.offset, self.scale)
+        pos_basis, vel_basis = self.table.at(max(s, 0.0))
+        h = self.prodmp.homogeneous()  # (2, N + 3)
+        m = np.array([[h[0] @ pos_basis, h[1] @ pos_basis], [h[0] @ vel_basis, h[1] @ vel_basis]])
+        gap = np.stack([(pos - self.offset) / self.scale - self.z @ pos_basis, vel / self.scale - self.z @ vel_basis])
+        ab = np.linalg.solve(m, gap)  # (2, D): the homogeneous solutions' amounts per DoF
+        return ProDMPPlan.from_z(self.prodmp, self.z + ab.T @ h, t, self.origin, self.offset, self.scale)
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        s = min(max(t - self.t0, 0.0), self.horizon)
+        s = min(max(t - self.origin, 0.0), self.horizon)
         pos_basis, vel_basis = self.table.at(s)
-        vel = self.z @ vel_basis if t - self.t0 < self.horizon else np.zeros(len(self.z))
+        vel = self.z @ vel_basis if t - self.origin < self.horizon else np.zeros(len(self.z))
         return self.z @ pos_basis * self.scale + self.offset, vel * self.scale
 
 
 class LinearPlan(Plan):
-    """A baseline's chunk: straight lines from `pos` at t0 through its actions at t0 + dt, t0 + 2 dt, ..."""
+    """A baseline's chunk (K, D) raw: action k is due at origin + (k + 1) dt (origin: the observation it was
+    planned from; default t0). From t0 on, straight lines from `pos` through the actions still due at least half a
+    step later (the earlier ones are past: the policy took that long), held at the last."""
 
-    def __init__(self, chunk: np.ndarray, t0: float, dt: float, pos: np.ndarray) -> None:
-        self.knots = np.concatenate([np.asarray(pos, np.float64)[None], np.asarray(chunk, np.float64)])
-        self.t0, self.dt = t0, dt
-        self.end = t0 + (len(self.knots) - 1) * dt
+    def __init__(self, chunk: np.ndarray, t0: float, dt: float, pos: np.ndarray,
+                 origin: float | None = None) -> None:
+        self.chunk, self.t0, self.dt = np.asarray(chunk, np.float64), t0, dt
+        self.origin = t0 if origin is None else origin
+        due = self.origin + dt * np.arange(1, len(self.chunk) + 1)
+        ahead = due >= t0 + 0.5 * dt
+        if not ahead.any():  # planned longer ago than the chunk lasts: go to its last action in one step
+            ahead[-1], due[-1] = True, t0 + dt
+        self.times = np.concatenate([[t0], due[ahead]])
+        self.knots = np.concatenate([np.asarray(pos, np.float64)[None], self.chunk[ahead]])
+        self.end = self.times[-1]
+
+    def handed_over(self, t: float, pos: np.ndarray, vel: np.ndarray | None = None) -> LinearPlan:
+        """The same chunk followed from t on, from the commanded `pos` there."""
+        return LinearPlan(self.chunk, t, self.dt, pos, self.origin)
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        u = (t - self.t0) / self.dt
-        if u >= len(self.knots) - 1:
+        if t >= self.end:
             return self.knots[-1].copy(), np.zeros(self.knots.shape[1])
-        k = max(int(np.floor(u)), 0)
-        frac = min(max(u - k, 0.0), 1.0)
-        slope = (self.knots[k + 1] - self.knots[k]) / self.dt
-        return self.knots[k] + frac * self.dt * slope, slope
+        k = max(int(np.searchsorted(self.times, t, side="right")) - 1, 0)
+        span = self.times[k + 1] - self.times[k]
+        slope = (self.knots[k + 1] - self.knots[k]) / span
+        return self.knots[k] + min(max(t - self.times[k], 0.0), span) * slope, slope
 
 
 class EnsemblePlan(Plan):
@@ -151,17 +193,29 @@ class Stream:
         never joined."""
         self.pending = [p for p in self.pending if p.t0 < plan.t0] + [plan]
 
-    def last(self, before: float = float("inf")) -> Plan:
-        """The plan that the stream follows at the end of the waiting ones (those starting before `before`)."""
-        waiting = [p for p in self.pending if p.t0 <= before]
-        return waiting[-1] if waiting else self.plan
+    def state_at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The (pos, vel) that `at(t)` will command, the waiting plans that start by then taken over, without
+        switching to them now."""
+        plan = self.plan
+        for waiting in self.pending:
+            if waiting.t0 > t:
+                break
+            plan = self._following(plan, waiting)
+        return plan.at(t)
+
+    def _following(self, current: Plan, plan: Plan) -> Plan:
+        """What the stream follows once `plan` takes over from `current`: the plan, or with ensembling the
+        average of the chunks that still cover its start."""
+        if self.ensemble_m is None or not isinstance(plan, LinearPlan):
+            return plan
+        members = current.plans if isinstance(current, EnsemblePlan) else \
+            [current] if isinstance(current, LinearPlan) else []
+        ensemble = EnsemblePlan([p for p in members if p.end > plan.t0] + [plan], self.ensemble_m)
+        ensemble.late = plan.late
+        return ensemble
 
     def _switch(self, plan: Plan) -> None:
-        if self.ensemble_m is not None and isinstance(plan, LinearPlan):
-            members = self.plan.plans if isinstance(self.plan, EnsemblePlan) else \
-                [self.plan] if isinstance(self.plan, LinearPlan) else []
-            late, plan = plan.late, EnsemblePlan([p for p in members if p.end > plan.t0] + [plan], self.ensemble_m)
-            plan.late = late
+        plan = self._following(self.plan, plan)
         old_pos, old_vel = self.plan.at(plan.t0)
         new_pos, new_vel = plan.at(plan.t0)
         self.joins.append(Join(plan.t0, float(np.abs(new_pos - old_pos).max()), new_vel - old_vel, plan.late))
@@ -186,6 +240,7 @@ class Controller:
         self.stream = Stream(start_pos, ensemble_m)
         self.recent: list[Plan] = []  # the last plans queued, each with its number `seq` (1, 2, ...) for serving
         self.rows: list[dict[str, np.ndarray]] = []  # observations, oldest first, with the commanded action
+        self.observed = (0.0, np.asarray(start_pos, np.float64), np.zeros(len(start_pos)))  # see observe()
         self.latency_s = latency_s  # expected inference time: the given one, then the largest measured
         if hasattr(agent.policy, "prodmp"):  # the setpoints' basis table, built here rather than in the first tick
             agent.policy.prodmp.table()
@@ -219,9 +274,10 @@ class Controller:
         """Record the observation of the control step at time t (default: now); the previous step's commanded
         action is the setpoint at t. Raises ValueError for a camera frame of another size than the earlier ones."""
         t = self.clock() if t is None else t
-        pos, _ = self.setpoint(t)
+        pos, vel = self.setpoint(t)
         key = self.agent.spec.action_key
         with self.lock:
+            self.observed = (t, pos, vel)  # the latest observation's time and the commanded state then
             for camera in self.agent.spec.image_keys:  # the planner stacks a camera's frames over the history
                 if self.rows and np.shape(obs[camera]) != self.rows[-1][camera].shape:
                     raise ValueError(f"{camera}: a frame of shape {list(np.shape(obs[camera]))}, but the earlier "
@@ -243,29 +299,26 @@ class Controller:
             if len(self.rows) < self.agent.t_obs + 1:
                 return
             history = {k: np.stack([r[k] for r in self.rows]) for k in self.rows[0]}
+            t_obs, obs_pos, obs_vel = self.observed
         start = self.clock() if now is None else now
         t_switch = start + self.latency_s
-        with self.lock:
-            pos, vel = self.stream.last().at(t_switch)
         began = time.perf_counter()
-        plan = self._plan(history, pos, vel, t_switch)
+        plan = self._plan(history, obs_pos, obs_vel, t_obs)
         if latency_s is None and now is not None:
             latency_s = time.perf_counter() - began
         done = start + latency_s if latency_s is not None else self.clock()
         self.latency_s = max(self.latency_s, done - start)
         with self.lock:
-            plan.late = done > t_switch
-            if plan.late:  # take over where it arrives, from the commanded state there
-                pos, vel = self.stream.last(before=done).at(done)
-                plan = plan.restarted(done, pos, vel) if isinstance(plan, ProDMPPlan) else \
-                    LinearPlan(plan.knots[1:], done, plan.dt, pos)
-                plan.late = True
+            late = done > t_switch
+            t_over = done if late else t_switch  # a late plan takes over where it arrives
+            plan = plan.handed_over(t_over, *self.stream.state_at(t_over))
+            plan.late = late
             plan.seq = self.recent[-1].seq + 1 if self.recent else 1
             self.stream.add(plan)
             self.recent = [*self.recent[-15:], plan]
 
     def _plan(self, history: dict[str, np.ndarray], pos: np.ndarray, vel: np.ndarray, t0: float) -> Plan:
-        """A chunk of the policy started at t0 from the commanded (pos, vel)."""
+        """The policy's chunk for the observation at t0, started there from the commanded (pos, vel) then."""
         agent, key = self.agent, self.agent.spec.action_key
         obs, _, _, images = agent.inputs([history])
         norm = agent.normalizer

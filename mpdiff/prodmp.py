@@ -238,6 +238,19 @@ class ProDMP:
         vel = np.concatenate([theta_vel * self._theta_scale, dxi1[:, None], self.tau * dxi2[:, None]], 1) / self.tau
         return pos, vel
 
+    def homogeneous(self) -> np.ndarray:
+        """(2, N + 3): one DoF's z vectors of the ODE's homogeneous solutions xi1 and tau xi2 (under relative_goal
+        without the goal's share of y0). Adding a h[0] + b h[1] to z moves the state at time 0 by a (position) and
+        b (velocity, per second) and leaves the forced response (weights, absolute goal) as it is; the change
+        decays to zero (the ODE is critically damped)."""
+        n = self.num_basis
+        h = np.zeros((2, n + 3))
+        h[0, n + 1] = 1.0
+        if self.relative_goal:  # the y0 column carries + the unscaled goal column; take it out again
+            h[0, n] = -1.0 / self._theta_scale[-1]
+        h[1, n + 2] = 1.0
+        return h
+
     def table(self, step: float = 2.5e-4, span: float = 2.0) -> BasisTable:
         """`basis` on a grid of about `step` seconds over [0, span tau], for reading at single times quickly (a
         1 kHz controller); built once per (step, span) and kept."""

@@ -18,10 +18,11 @@ replies are msgpack maps; every reply has "ok" (and "error" when false):
 Times ("t", a plan's "t0") are seconds on the server's monotonic clock. A client at 1 kHz should not ask for every
 setpoint (a round trip per tick: 9 % of ticks missed on BTM, docs/experiments/deployment.md) but for the plans,
 and decode them itself: `PlanClient` does, with the same `Stream` as the server's controller. A plan is
-{"seq", "t0", "late", "kind": "prodmp", "params": [P], "pos": [D], "vel": [D]} (MPD: the ProDMP parameters,
-normalised, started at the raw commanded state; decoded with `ProDMP(**prodmp)` and the action's offset and scale)
-or {"seq", "t0", "late", "kind": "linear", "dt", "knots": [(K + 1) D]} (a baseline's chunk after the commanded
-position at t0, row-major).
+{"seq", "t0", "origin", "late", "kind": "prodmp", "z": [D (N + 3)]} (MPD: per DoF the ProDMP's weights, goal and
+start state, normalised, row-major, with time 0 at "origin"; decoded with `ProDMP(**prodmp)` and the action's offset
+and scale) or {"seq", "t0", "origin", "late", "kind": "linear", "dt", "pos": [D], "chunk": [K D]} (a baseline's
+chunk, action k due at origin + (k + 1) dt, followed from the commanded "pos" at t0; raw units, row-major).
+"t0" is when the plan takes over (see mpdiff.deploy).
 
 A malformed request (not msgpack, not a map, unknown op, missing or extra keys, wrong widths, non-numbers, NaN,
 frames whose bytes do not match their shape, over `max_bytes`) gets {"ok": false, "error": "..."} and a line in
@@ -235,12 +236,12 @@ def plan_message(plan) -> dict:  # noqa: ANN001
     """A Controller's plan as the "plans" reply carries it (see the module's docstring)."""
     from mpdiff.deploy import LinearPlan, ProDMPPlan
 
-    head = {"seq": plan.seq, "t0": plan.t0, "late": bool(plan.late)}
+    head = {"seq": plan.seq, "t0": plan.t0, "origin": plan.origin, "late": bool(plan.late)}
     if isinstance(plan, ProDMPPlan):
-        return {**head, "kind": "prodmp", "params": plan.params.tolist(), "pos": plan.pos.tolist(),
-                "vel": plan.vel.tolist()}
+        return {**head, "kind": "prodmp", "z": plan.z.ravel().tolist()}
     if isinstance(plan, LinearPlan):
-        return {**head, "kind": "linear", "dt": plan.dt, "knots": plan.knots.ravel().tolist()}
+        return {**head, "kind": "linear", "dt": plan.dt, "pos": plan.knots[0].tolist(),
+                "chunk": plan.chunk.ravel().tolist()}
     raise TypeError(f"no message for a {type(plan).__name__}")
 
 
@@ -249,11 +250,10 @@ def plan_from_message(message: dict, prodmp, offset: np.ndarray, scale: np.ndarr
     from mpdiff.deploy import LinearPlan, ProDMPPlan
 
     if message["kind"] == "prodmp":
-        plan = ProDMPPlan(prodmp, np.asarray(message["params"]), message["t0"], np.asarray(message["pos"]),
-                          np.asarray(message["vel"]), offset, scale)
+        plan = ProDMPPlan.from_z(prodmp, np.asarray(message["z"]), message["t0"], message["origin"], offset, scale)
     else:
-        knots = np.asarray(message["knots"], np.float64).reshape(-1, len(offset))
-        plan = LinearPlan(knots[1:], message["t0"], message["dt"], knots[0])
+        chunk = np.asarray(message["chunk"], np.float64).reshape(-1, len(offset))
+        plan = LinearPlan(chunk, message["t0"], message["dt"], np.asarray(message["pos"]), message["origin"])
     plan.seq, plan.late = message["seq"], message["late"]
     return plan
 

@@ -67,6 +67,17 @@ def test_a_plan_slower_than_the_replanning_period_still_takes_over_before_the_ne
     assert np.abs(np.diff(pos, axis=0)).max() / SCALE.min() < 0.05  # no jump anywhere in the 1 kHz stream
 
 
+@pytest.mark.parametrize("ensemble_m", [None, 0.01])
+def test_a_baseline_plan_made_while_another_waits_starts_where_the_stream_will_be(ensemble_m) -> None:  # noqa: ANN001
+    """As above for a baseline: the second plan starts from the state of the first as the stream will follow it,
+    the average of the chunks with ensembling, not the waiting chunk alone (the stream once jumped there)."""
+    ctrl = Controller(agent("dp_t"), start_pos=OFFSET, clock=lambda: 0.0, ensemble_m=ensemble_m)
+    # plans every 0.3 s; the third takes 0.5 s and still waits (from 1.1 s) when the fourth is made at 0.9 s
+    run(ctrl, 2.0, lambda i: 0.5 if i == 2 else 0.1, replan_every=300)
+    assert [round(j.t, 6) for j in ctrl.joins][:4] == [0.1, 0.4, 1.1, 1.4]
+    assert max(j.pos_jump for j in ctrl.joins) < 1e-9
+
+
 @pytest.mark.parametrize("name", ["beso", "dp_t", "dp_c"])
 def test_baseline_joins_are_measured(name: str) -> None:
     ctrl = Controller(agent(name), start_pos=OFFSET, latency_s=0.02, clock=lambda: 0.0)
@@ -205,3 +216,39 @@ def test_temporal_ensembling_averages_the_chunks_that_cover_a_time() -> None:
     ctrl = Controller(agent("dp_t"), start_pos=OFFSET, latency_s=0.02, clock=lambda: 0.0, ensemble_m=0.01)
     run(ctrl, 2.5, lambda i: 0.02)
     assert len(ctrl.joins) == 5 and all(np.isfinite([j.pos_jump, j.vel_jump]).all() for j in ctrl.joins)
+
+
+def test_a_handed_over_mpd_plan_passes_through_the_commanded_state_and_keeps_its_timing() -> None:
+    from mpdiff.deploy import ProDMPPlan
+
+    a = agent("mpd")
+    prodmp = a.policy.prodmp
+    params = np.random.default_rng(0).normal(size=prodmp.num_params)
+    plan = ProDMPPlan(prodmp, params, 1.0, OFFSET, np.array([0.3, -0.2]), OFFSET, SCALE)
+    t = 1.0 + 0.25 * prodmp.tau  # handed over a quarter of tau after the observation it was planned from
+    pos, vel = plan.at(t)
+    target_pos, target_vel = pos + np.array([0.02, -0.05]), vel + np.array([-0.4, 0.1])
+    handed = plan.handed_over(t, target_pos, target_vel)
+    assert (handed.t0, handed.origin) == (t, 1.0)
+    np.testing.assert_allclose(handed.at(t)[0], target_pos, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(handed.at(t)[1], target_vel, rtol=0, atol=1e-7)
+    # the difference decays: a tau and a half later the handed-over plan is back on the original one
+    gap = np.abs(np.array(handed.at(t + 1.5 * prodmp.tau)[0]) - plan.at(t + 1.5 * prodmp.tau)[0]) / SCALE
+    assert gap.max() < 0.01 * 0.05 / SCALE.min()
+
+
+@pytest.mark.parametrize("name", ["dp_t", "mpd"])
+def test_a_slow_plan_keeps_the_time_of_its_observation(name: str) -> None:
+    """With 0.22 s of inference (2.2 control steps), a baseline's action k is still commanded at t_o + (k + 1) dt,
+    the actions already past are skipped, and MPD's ProDMP keeps t_o as its time zero."""
+    ctrl = Controller(agent(name), start_pos=OFFSET, latency_s=0.22, clock=lambda: 0.0)
+    for k in range(4):
+        ctrl.observe({"pos": np.array([np.sin(k / 10), np.cos(k / 10)])}, k / 10)
+    t_obs = 0.3
+    ctrl.replan(now=t_obs, latency_s=0.22)
+    plan = ctrl.recent[-1]
+    assert not plan.late and plan.t0 == pytest.approx(t_obs + 0.22) and plan.origin == t_obs
+    if name == "dp_t":
+        assert len(plan.knots) == len(plan.chunk) - 2 + 1  # actions 0 and 1 were due before t_o + 0.22 + dt / 2
+        for k in range(3, len(plan.chunk)):
+            np.testing.assert_allclose(ctrl.setpoint(t_obs + (k + 1) * 0.1)[0], plan.chunk[k], rtol=0, atol=1e-12)

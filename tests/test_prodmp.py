@@ -475,3 +475,20 @@ def test_basis_table_reads_the_exact_basis_at_any_time(num_basis: int, dt: float
     assert np.abs(vel - exact_vel).max() <= 1e-6 * np.abs(exact_vel).max()
     k = 1234  # a grid point: the stored rows themselves
     np.testing.assert_array_equal(table.at(k * table.step)[0], table.pos[k])
+
+
+@pytest.mark.parametrize("relative_goal", [True, False])
+def test_homogeneous_columns_are_the_odes_free_responses(relative_goal: bool) -> None:
+    """basis @ h = the closed forms xi1 = (1 + alpha s/2) e^{-alpha s/2} and tau xi2 = tau s e^{-alpha s/2}: no
+    share of the goal, whatever its scale (auto_scale_basis rescales the goal column)."""
+    prodmp = ProDMP(num_dof=2, num_basis=12, dt=1 / 30, traj_steps=12, auto_scale_basis=True,
+                    relative_goal=relative_goal)
+    times = np.linspace(0.0, 3.0 * prodmp.tau, 31)
+    pos, vel = prodmp.basis(times)
+    h = prodmp.homogeneous()
+    s, a, tau = times / prodmp.tau, prodmp.alpha, prodmp.tau
+    decay = np.exp(-a * s / 2)
+    np.testing.assert_allclose(pos @ h[0], (1 + a * s / 2) * decay, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(pos @ h[1], tau * s * decay, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(vel @ h[0], -(a**2) / 4 * s * decay / tau, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(vel @ h[1], (1 - a * s / 2) * decay, rtol=0, atol=1e-12)
