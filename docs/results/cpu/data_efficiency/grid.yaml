@@ -5,6 +5,7 @@ policies:
 - mpd
 - dp_t
 - beso
+- dp_c
 seeds:
 - 0
 num_demos:
