@@ -57,32 +57,28 @@ class HoldPlan(Plan):
 
 
 class ProDMPPlan(Plan):
-    """An MPD chunk: its ProDMP parameters (P,) (normalised units) started at `origin` (default t0) from the raw
-    (pos, vel), followed from t0 on; decoded at any time through the ProDMP's `table` (exact at its 0.25 ms grid,
-    within 1e-9 between); `offset` and `scale` map the ProDMP's normalised units to raw ones."""
+    """An MPD chunk: per DoF the ProDMP's coefficients z (D, N + 3) = [w_1 .. w_N, g, y0, v0] (normalised units,
+    ProDMP.basis's layout) with time 0 at `origin`, followed from t0 on; decoded at any time through the ProDMP's
+    `table` (exact at its 0.25 ms grid, within 1e-9 between); `offset` and `scale` map the ProDMP's normalised units
+    to raw ones. `start` makes one from the policy's parameters and a raw start state."""
 
-    def __init__(self, prodmp, params: np.ndarray, t0: float, pos: np.ndarray, vel: np.ndarray,  # noqa: ANN001
-                 offset: np.ndarray, scale: np.ndarray, origin: float | None = None) -> None:
+    def __init__(self, prodmp, z: np.ndarray, t0: float, origin: float, offset: np.ndarray,  # noqa: ANN001
+                 scale: np.ndarray) -> None:
+        self.prodmp, self.t0, self.origin = prodmp, t0, origin
+        self.z = np.asarray(z, np.float64).reshape(prodmp.num_dof, -1)
         self.offset, self.scale = np.asarray(offset, np.float64), np.asarray(scale, np.float64)
-        params, pos, vel = (np.asarray(x, np.float64) for x in (params, pos, vel))
-        # z per DoF: [w_1 .. w_N, g, y0, v0] (ProDMP.basis's layout)
-        z = np.concatenate([params.reshape(prodmp.num_dof, -1), ((pos - self.offset) / self.scale)[:, None],
-                            (vel / self.scale)[:, None]], axis=1)
-        self._set(prodmp, z, t0, t0 if origin is None else origin)
-
-    def _set(self, prodmp, z: np.ndarray, t0: float, origin: float) -> None:  # noqa: ANN001
-        self.prodmp, self.z, self.t0, self.origin = prodmp, z, t0, origin
         self.table = prodmp.table()
         self.horizon = 6 * prodmp.tau  # where the basis is defined; held beyond
 
     @classmethod
-    def from_z(cls, prodmp, z: np.ndarray, t0: float, origin: float, offset: np.ndarray,  # noqa: ANN001
-               scale: np.ndarray) -> ProDMPPlan:
-        """The plan with these coefficients z (D, N + 3), as `plan.z` holds them."""
-        plan = cls.__new__(cls)
-        plan.offset, plan.scale = np.asarray(offset, np.float64), np.asarray(scale, np.float64)
-        plan._set(prodmp, np.asarray(z, np.float64).reshape(prodmp.num_dof, -1), t0, origin)
-        return plan
+    def start(cls, prodmp, params: np.ndarray, t0: float, pos: np.ndarray, vel: np.ndarray,  # noqa: ANN001
+              offset: np.ndarray, scale: np.ndarray) -> ProDMPPlan:
+        """The ProDMP of parameters (P,) (normalised) started at t0 from the raw (pos, vel)."""
+        offset, scale = np.asarray(offset, np.float64), np.asarray(scale, np.float64)
+        z = np.concatenate([np.asarray(params, np.float64).reshape(prodmp.num_dof, -1),
+                            ((np.asarray(pos, np.float64) - offset) / scale)[:, None],
+                            (np.asarray(vel, np.float64) / scale)[:, None]], axis=1)
+        return cls(prodmp, z, t0, t0, offset, scale)
 
     def handed_over(self, t: float, pos: np.ndarray, vel: np.ndarray) -> ProDMPPlan:
         """This plan followed from t on, through the raw (pos, vel) at t: the ODE's homogeneous solutions take up
@@ -94,13 +90,13 @@ class ProDMPPlan(Plan):
             n = self.prodmp.num_basis + 1
             z = self.z.copy()
             z[:, n], z[:, n + 1] = (pos - self.offset) / self.scale, vel / self.scale
-            return ProDMPPlan.from_z(self.prodmp, z, t, t, self.offset, self.scale)
+            return ProDMPPlan(self.prodmp, z, t, t, self.offset, self.scale)
         pos_basis, vel_basis = self.table.at(max(s, 0.0))
         h = self.prodmp.homogeneous()  # (2, N + 3)
         m = np.array([[h[0] @ pos_basis, h[1] @ pos_basis], [h[0] @ vel_basis, h[1] @ vel_basis]])
         gap = np.stack([(pos - self.offset) / self.scale - self.z @ pos_basis, vel / self.scale - self.z @ vel_basis])
         ab = np.linalg.solve(m, gap)  # (2, D): the homogeneous solutions' amounts per DoF
-        return ProDMPPlan.from_z(self.prodmp, self.z + ab.T @ h, t, self.origin, self.offset, self.scale)
+        return ProDMPPlan(self.prodmp, self.z + ab.T @ h, t, self.origin, self.offset, self.scale)
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         s = min(max(t - self.origin, 0.0), self.horizon)
@@ -327,7 +323,7 @@ class Controller:
         init_vel = torch.as_tensor((vel / norm.scale[key])[None], dtype=torch.float32, device=dev)
         if hasattr(agent.policy, "predict_params"):
             params = agent.policy.predict_params(obs, init_pos, init_vel, images=images, generator=self.generator)
-            return ProDMPPlan(agent.policy.prodmp, params[0].double().cpu().numpy(), t0, pos, vel,
+            return ProDMPPlan.start(agent.policy.prodmp, params[0].double().cpu().numpy(), t0, pos, vel,
                               norm.offset[key], norm.scale[key])
         chunk = agent.policy.predict(obs, init_pos, init_vel, images=images, generator=self.generator)
         raw = norm.denormalize(key, chunk[0].double().cpu().numpy())

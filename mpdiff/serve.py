@@ -250,7 +250,7 @@ def plan_from_message(message: dict, prodmp, offset: np.ndarray, scale: np.ndarr
     from mpdiff.deploy import LinearPlan, ProDMPPlan
 
     if message["kind"] == "prodmp":
-        plan = ProDMPPlan.from_z(prodmp, np.asarray(message["z"]), message["t0"], message["origin"], offset, scale)
+        plan = ProDMPPlan(prodmp, np.asarray(message["z"]), message["t0"], message["origin"], offset, scale)
     else:
         chunk = np.asarray(message["chunk"], np.float64).reshape(-1, len(offset))
         plan = LinearPlan(chunk, message["t0"], message["dt"], np.asarray(message["pos"]), message["origin"])

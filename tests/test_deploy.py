@@ -224,7 +224,7 @@ def test_a_handed_over_mpd_plan_passes_through_the_commanded_state_and_keeps_its
     a = agent("mpd")
     prodmp = a.policy.prodmp
     params = np.random.default_rng(0).normal(size=prodmp.num_params)
-    plan = ProDMPPlan(prodmp, params, 1.0, OFFSET, np.array([0.3, -0.2]), OFFSET, SCALE)
+    plan = ProDMPPlan.start(prodmp, params, 1.0, OFFSET, np.array([0.3, -0.2]), OFFSET, SCALE)
     t = 1.0 + 0.25 * prodmp.tau  # handed over a quarter of tau after the observation it was planned from
     pos, vel = plan.at(t)
     target_pos, target_vel = pos + np.array([0.02, -0.05]), vel + np.array([-0.4, 0.1])
