@@ -30,6 +30,7 @@ import os
 import platform
 import shutil
 import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -298,7 +299,10 @@ def run_local(specs: list[RunSpec], max_parallel: int) -> list[dict]:
     import multiprocessing as mp
 
     records = []
-    previous = signal.signal(signal.SIGTERM, _interrupt)  # `kill` stops a sweep as Ctrl-C does
+    # `kill` stops a sweep as Ctrl-C does; Python lets only the main thread set handlers (a sweep started from
+    # a notebook's or a service's worker thread keeps the default SIGTERM)
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _interrupt) if in_main else None
     try:
         if max_parallel == 1:
             return [_print(run_guarded(s)) for s in specs]
@@ -312,7 +316,8 @@ def run_local(specs: list[RunSpec], max_parallel: int) -> list[dict]:
             pool.terminate()
             pool.join()
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        if in_main:
+            signal.signal(signal.SIGTERM, previous)
     return records
 
 

@@ -8,6 +8,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -199,6 +200,26 @@ def test_a_failing_run_is_recorded_and_the_others_go_on(tmp_path: Path, capsys) 
         run = tmp_path / "out" / "oa" / policy / "n8" / "seed0"
         assert "bogus" in json.loads((run / "sweep-error.json").read_text())["error"]
         assert not (run / "sweep.json").exists()
+
+
+def test_a_sweep_runs_from_a_thread_other_than_the_main_one(tmp_path: Path, capsys) -> None:
+    # Python lets only the main thread install signal handlers: a sweep started from a notebook's or a service's
+    # worker thread must not fail on its SIGTERM handler
+    grid = write_grid(tmp_path / "g.yaml", overrides="{net.bogus: 1}", seeds="[0]")  # fails fast, recorded
+    outcome: dict = {}
+
+    def sweep() -> None:
+        try:
+            outcome["rc"] = main(["sweep", str(grid), "--out", str(tmp_path / "out"), *SERIAL])
+        except BaseException as e:  # noqa: BLE001 (reported by the assertion below)
+            outcome["error"] = repr(e)
+
+    worker = threading.Thread(target=sweep)
+    worker.start()
+    worker.join(120)
+    assert outcome == {"rc": 1}, outcome
+    assert capsys.readouterr().out.splitlines()[-1] == "0 runs complete, 2 failed (started again on a restart)"
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
 
 
 def test_missing_backends_say_what_to_install(tmp_path: Path, capsys, monkeypatch) -> None:
