@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -14,7 +15,7 @@ from mpdiff.data.normalize import Normalizer
 from mpdiff.data.spec import DatasetSpec
 from mpdiff.data.windows import features
 from mpdiff.errors import InputError
-from mpdiff.policies.base import Policy
+from mpdiff.policies.base import Policy, PolicyConfig
 from mpdiff.policies.registry import POLICIES, build_policy
 
 
@@ -111,10 +112,14 @@ class Agent:
         return raw.reshape(*raw.shape[:2], *shape)
 
 
-def load(run_dir: str | Path, checkpoint: str = "best", device: str | torch.device = "cpu") -> Agent:
-    """The EMA policy of a training run with its normalisation; nothing is unpickled.
+def load(run_dir: str | Path, checkpoint: str = "best", device: str | torch.device = "cpu",
+         sampler_steps: int | None = None) -> Agent:
+    """The EMA policy of a training run with its normalisation; nothing is unpickled. `sampler_steps` samples
+    with that many denoising steps instead of the run's (`diffusion.num_steps` or `ddpm.num_steps`; the same
+    weights: the noise levels the network was trained on do not depend on it).
 
-    Raises InputError for a missing or corrupt file, or a checkpoint that belongs to another policy."""
+    Raises InputError for a missing or corrupt file, a checkpoint that belongs to another policy, or sampler steps
+    that the policy does not take."""
     run_dir = Path(run_dir)
     config_path = run_dir / "config.json"
     try:
@@ -128,7 +133,10 @@ def load(run_dir: str | Path, checkpoint: str = "best", device: str | torch.devi
     if name not in POLICIES:
         raise InputError(f"{config_path}: unknown policy {name!r}")
     config_cls, _ = POLICIES[name]
-    policy = build_policy(name, from_dict(config_cls, config["policy"]))
+    policy_config = from_dict(config_cls, config["policy"])
+    if sampler_steps is not None:
+        policy_config = with_sampler_steps(policy_config, sampler_steps, f"{config_path}")
+    policy = build_policy(name, policy_config)
     ckpt = load_checkpoint(run_dir / "checkpoints" / checkpoint, training=False)
     if ckpt["state"].get("policy_name") != name:
         raise InputError(f"{run_dir / 'checkpoints' / checkpoint}: a checkpoint of policy "
@@ -143,3 +151,17 @@ def load(run_dir: str | Path, checkpoint: str = "best", device: str | torch.devi
     agent = Agent(policy.to(device), normalizer, spec, run_dir)
     agent.step = ckpt["state"].get("step")
     return agent
+
+
+def with_sampler_steps(config: PolicyConfig, steps: int, where: str) -> PolicyConfig:
+    """`config` with its sampler's number of denoising steps set (MPD and BESO: diffusion.num_steps; DP-T and DP-C:
+    ddpm.num_steps; the one-step MPD: consistency.sample_steps). Raises InputError, naming `where`, for a policy
+    without one or steps out of its range."""
+    for section, key in (("consistency", "sample_steps"), ("diffusion", "num_steps"), ("ddpm", "num_steps")):
+        sampler = getattr(config, section, None)
+        if sampler is not None and hasattr(sampler, key):
+            try:
+                return dataclasses.replace(config, **{section: dataclasses.replace(sampler, **{key: steps})})
+            except ValueError as e:
+                raise InputError(f"{where}: sampler steps {steps}: {e}") from e
+    raise InputError(f"{where}: this policy ({type(config).__name__}) takes no sampler steps")

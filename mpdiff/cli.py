@@ -252,6 +252,10 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
                     help="environment processes; results are reproducible for the same seed and K")
     ev.add_argument("--t-act", type=_positive_int, default=None, metavar="N",
                     help="actions executed per chunk before re-planning (default: the policy's)")
+    ev.add_argument("--sampler-steps", type=_positive_int, default=None, metavar="N",
+                    help="denoising steps per chunk instead of the run's (the same weights; MPD and BESO:"
+                         " diffusion.num_steps, DP-T and DP-C: ddpm.num_steps, the one-step MPD:"
+                         " consistency.sample_steps); recorded in the result as sampler_steps")
     ev.add_argument("--control-hz", type=float, default=None, metavar="HZ",
                     help="execute each chunk as setpoints at HZ (a multiple of the control rate, e.g. 50 or 250 on"
                          " the 10 Hz tasks): MPD re-decodes its ProDMP, the others interpolate linearly; adds hr_*"
@@ -659,7 +663,8 @@ def _cmd_eval(args: argparse.Namespace, extra: list[str]) -> int:
                         timeout_s=args.timeout, controller=args.controller,
                         latency_s=None if args.latency is None else args.latency / 1000, ensemble_m=args.ensemble_m)
     result = evaluate(args.run, cfg, args.out, checkpoint=args.checkpoint, device=resolve_device(args.device),
-                      progress=not args.no_progress, force=args.force, latency_calls=args.latency_calls)
+                      progress=not args.no_progress, force=args.force, latency_calls=args.latency_calls,
+                      sampler_steps=args.sampler_steps)
     print(format_result(result))
     print(f"result -> {args.out or Path(args.run) / 'eval' / f'{args.task}.json'}")
     return 0

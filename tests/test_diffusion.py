@@ -616,3 +616,45 @@ def test_every_sampler_takes_a_generator(name: str) -> None:
     out = get_sampler(name)(lambda x, s: 0.5 * x, x, get_sigmas("exponential", 3, 0.05, 1.0),
                             generator=torch.Generator().manual_seed(0))
     assert out.shape == x.shape
+
+
+MODE, WIDTH = 0.5, 0.05  # x0 = +-MODE + N(0, WIDTH^2), equal weights: a sharp two-way decision (OA's rows)
+
+
+def mixture_x0_mean(x: torch.Tensor, a: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """E[x0 | a x0 + s n = x] for the two-mode mixture above (each mode's Gaussian posterior, weighted by its
+    responsibility): the ideal denoiser, whatever the parametrisation (DDPM: a = sqrt(abar), s = sqrt(1 - abar);
+    EDM: a = 1, s = sigma)."""
+    v = (a * WIDTH) ** 2 + s**2
+    right = torch.sigmoid(2 * a * MODE * x / v)  # responsibility of +MODE: exp(-(x - aM)^2 / 2v) / (sum of both)
+    post = lambda m: m + a * WIDTH**2 / v * (x - a * m)  # noqa: E731
+    return right * post(MODE) + (1 - right) * post(-MODE)
+
+
+def between_modes(x: torch.Tensor) -> float:
+    return (x.abs() < MODE / 2).double().mean().item()
+
+
+def test_five_ddpm_steps_cannot_sample_a_sharp_two_way_decision_even_with_the_ideal_model() -> None:
+    """Why DP-T's 5 steps (the paper's) lose to 20-50 on OA with the same weights (learning.md 1.6g): on the 100-step
+    cosine schedule, the strided ancestral sampler (and DDIM) with the *ideal* noise prediction of a two-mode
+    mixture puts 15 % of its samples between the modes at 5 steps, 3 % at 10 (DP-C's) and under 1 % at 20; BESO's
+    5 Euler steps on sigma 1 .. 0.05 put 0.1 % there. A policy sampling between 'left' and 'right' of an obstacle
+    goes into it."""
+    schedule = DDPMSchedule(100)
+    abar = schedule.alphas_cumprod
+
+    def eps(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        a = abar[t].to(x.dtype)[:, None].sqrt()
+        s = (1 - a**2).sqrt()
+        return (x - a * mixture_x0_mean(x, a, s)) / s
+
+    x = torch.randn(100000, 1, generator=torch.Generator().manual_seed(13), dtype=torch.float64)
+    ddpm = {n: between_modes(sample_ddpm(eps, x, schedule, n, clip_sample=None,
+                                         generator=torch.Generator().manual_seed(14))) for n in (5, 10, 20)}
+    ddim5 = between_modes(sample_ddim(eps, x, schedule, 5, clip_sample=None))
+    assert ddpm[5] > 0.12 and ddim5 > 0.10 and 0.01 < ddpm[10] < 0.05 and ddpm[20] < 0.005, (ddpm, ddim5)
+    one = torch.ones((), dtype=torch.float64)
+    euler = sample_euler(lambda y, sigma: mixture_x0_mean(y, one, sigma[:, None]), x * 1.0,
+                         sigmas_exponential(5, 0.05, 1.0))
+    assert between_modes(euler) < 0.005

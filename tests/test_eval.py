@@ -227,6 +227,21 @@ def test_quickstart_smoke(tmp_path: Path, capsys: pytest.CaptureFixture) -> None
 
 
 @shares_run
+def test_eval_samples_with_other_sampler_steps_and_records_them(run: Path, tmp_path: Path) -> None:
+    import mpdiff
+
+    agent = mpdiff.load(run, "last", sampler_steps=7)
+    levels, _ = agent.policy.diffusion.levels(torch.float64)
+    assert agent.policy.config.diffusion.num_steps == 7 and len(levels) == 7, levels
+    with pytest.raises(mpdiff.InputError, match=r"config.json: sampler steps 0: diffusion.num_steps must be >= 1"):
+        mpdiff.load(run, "last", sampler_steps=0)
+    out = tmp_path / "btm.json"
+    assert main(["eval", str(run), "--task", "btm", "--episodes", "1", "--workers", "1", "--checkpoint", "last",
+                 "--sampler-steps", "2", "--latency-calls", "2", "--out", str(out), "--no-progress"]) == 0
+    assert json.loads(out.read_text())["sampler_steps"] == 2
+
+
+@shares_run
 def test_bad_eval_inputs_exit_2_with_one_line(run: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     from paths import OA
 

@@ -168,11 +168,13 @@ def policy_latency(agent: Agent, episode: Episode, view: TaskView, per_step: int
 
 def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = None, *, checkpoint: str = "best",
              device: str | torch.device = "cpu", progress: bool = True, latency_calls: int = 200,
-             make_env: Callable | None = None, on_chunk: Callable | None = None, force: bool = False) -> dict:
+             make_env: Callable | None = None, on_chunk: Callable | None = None, force: bool = False,
+             sampler_steps: int | None = None) -> dict:
     """Evaluate a run and write the result files (module docstring); returns the result dict.
-    `out` defaults to RUN/eval/TASK.json; an existing result is replaced (with its videos) only with `force`."""
+    `out` defaults to RUN/eval/TASK.json; an existing result is replaced (with its videos) only with `force`.
+    `sampler_steps`: denoising steps per chunk instead of the run's (`mpdiff.load`)."""
     run_dir = Path(run_dir)
-    agent = load(run_dir, checkpoint, device)
+    agent = load(run_dir, checkpoint, device, sampler_steps=sampler_steps)
     view = task_view(cfg.task)
     out = Path(out) if out is not None else run_dir / "eval" / f"{cfg.task}.json"
     if out.suffix != ".json":
@@ -218,7 +220,8 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
     commit, dirty = git_commit()
     result = {
         "task": cfg.task, "policy": config["policy_name"], "preset": config["preset"], "run": str(run_dir),
-        "checkpoint": checkpoint, "training_steps": agent.step, "demos": demos, "seed": cfg.seed,
+        "checkpoint": checkpoint, "training_steps": agent.step, "sampler_steps": sampler_steps, "demos": demos,
+        "seed": cfg.seed,
         "reset_seed": cfg.reset_seed, "episodes": len(records), "workers": cfg.workers, "t_act": t_act,
         "control_hz": cfg.control_hz, "controller": cfg.controller,
         "controller_latency_s": cfg.latency_s, "ensemble_m": cfg.ensemble_m,
