@@ -78,6 +78,8 @@ def test_obstacle_avoidance_presets_follow_the_authors(policy: str, preset: str)
         assert (cfg.dataset.pad_start, cfg.dataset.pad_end, cfg.train.grad_clip) == (2, 11, 1.0)
     elif policy == "mpd":
         assert p["obs_tokens"] == "steps" and p["diffusion"]["sigma_max"] == 10.0
+    if policy == "dp_t":  # 50 DDPM steps on OA's two-way decisions at cpu (learning.md 1.6g), the paper's 5 elsewhere
+        assert p["ddpm"]["num_steps"] == (50 if preset == "cpu" else 5)
     if not (policy == "mpd" and preset == "cpu"):  # the dataset and the loop as the authors' for the others
         assert (cfg.dataset.pad_start, cfg.dataset.pad_end, cfg.train.grad_clip) == (0, 0, 0.0)
     assert cfg.train.steps == {"paper": 50000, "cpu": 40000, "tiny": 200}[preset]
