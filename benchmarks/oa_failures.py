@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -65,11 +66,19 @@ def summarise(result: Path) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("results", nargs="+", type=Path, help="`mpdiff eval --task oa` result files (RESULT.json)")
+    status = 0
     for result in ap.parse_args().results:
-        s = summarise(result)
+        try:
+            s = summarise(result)
+        except FileNotFoundError as e:
+            print(f"{result}: {e.filename} is missing (mpdiff eval --task oa writes it beside the result)",
+                  file=sys.stderr)
+            status = 2
+            continue
         contacts = ", ".join(f"{k} {v}" for k, v in s["contacts"].items()) or "none"
         routes = ", ".join(f"{k} {v}" for k, v in s["routes"].items())
         print(f"{result}: {s['successes']}/{s['episodes']} succeeded; contacts: {contacts}; at y = 20 mm: {routes}")
+    sys.exit(status)
 
 
 if __name__ == "__main__":
