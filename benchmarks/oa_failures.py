@@ -3,9 +3,10 @@
     python benchmarks/oa_failures.py RESULT.json [RESULT.json ...]
 
 Reads each result's RESULT.episodes.jsonl and RESULT.paths.npz (written by `mpdiff eval --task oa`) and prints, per
-result: the successes; the contacts by obstacle (row 2's split into the side facing the gap between its two
-obstacles and the outer side); and the tool's x where it first reaches y = 20 mm, 60 mm before row 2, in five
-bins: wide left (x < 400 mm), undecided left (400-450), the gap (450-550), undecided right (550-600), wide right
+result: the successes; the contacts by obstacle (the environment's names: l1_mid; row 2's l2_top at x = 425 mm,
+the left one, and l2_bot at 575 mm, each split into the side facing the gap between them and the outer side; row 3's
+l3_top, l3_mid, l3_bot from left to right); and the tool's x where it first reaches y = 20 mm, 60 mm before row 2,
+in five bins: wide left (x < 400 mm), undecided left (400-450), the gap (450-550), undecided right (550-600), wide right
 (> 600). A policy that threads row 2's gap precisely has few inner contacts; one that goes round it has few
 episodes in the gap bin. Say what a change of success comes from (learning.md 1.7, DP-T under latency) before
 calling it a fix.
@@ -46,14 +47,25 @@ def approach_route(path: np.ndarray) -> str | None:
 
 
 def summarise(result: Path) -> dict:
-    stem = result.with_suffix("")
-    episodes = [json.loads(line) for line in Path(f"{stem}.episodes.jsonl").read_text().splitlines()]
+    """{"successes": int, "episodes": int, "contacts": {obstacle (contact_obstacle's names): count}, "routes":
+    {ROUTES entry: count}} of an OA result; episodes that recorded no path (none of their steps ran) count in
+    neither. Raises ValueError for a result of another task, FileNotFoundError for a missing file."""
+    meta = json.loads(result.read_text())
+    if meta.get("task") != "oa":
+        raise ValueError(f"a result of task {meta.get('task')!r}, not oa")
+    files = meta.get("files") or {}
+    episodes_file = result.parent / files.get("episodes", f"{result.stem}.episodes.jsonl")
+    paths_file = result.parent / files.get("paths", f"{result.stem}.paths.npz")
+    episodes = [json.loads(line) for line in episodes_file.read_text().splitlines()]
     contacts: dict[str, int] = {}
     routes = dict.fromkeys(ROUTES, 0)
-    with np.load(f"{stem}.paths.npz") as paths:
+    with np.load(paths_file) as paths:
         for e in episodes:
-            path = paths[f"ep_{e['index']:04d}"]
-            if e["contact"]:
+            key = f"ep_{e['index']:04d}"
+            if key not in paths.files or len(paths[key]) == 0:
+                continue
+            path = paths[key]
+            if e.get("contact"):
                 name = contact_obstacle(path[-1])
                 contacts[name] = contacts.get(name, 0) + 1
             route = approach_route(path)
@@ -73,6 +85,10 @@ def main() -> None:
         except FileNotFoundError as e:
             print(f"{result}: {e.filename} is missing (mpdiff eval --task oa writes it beside the result)",
                   file=sys.stderr)
+            status = 2
+            continue
+        except (ValueError, KeyError, json.JSONDecodeError) as e:
+            print(f"{result}: not an OA result of mpdiff eval ({e})", file=sys.stderr)
             status = 2
             continue
         contacts = ", ".join(f"{k} {v}" for k, v in s["contacts"].items()) or "none"

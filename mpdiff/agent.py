@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
@@ -15,8 +14,8 @@ from mpdiff.data.normalize import Normalizer
 from mpdiff.data.spec import DatasetSpec
 from mpdiff.data.windows import features
 from mpdiff.errors import InputError
-from mpdiff.policies.base import Policy, PolicyConfig
-from mpdiff.policies.registry import POLICIES, build_policy
+from mpdiff.policies.base import Policy
+from mpdiff.policies.registry import POLICIES, build_policy, with_sampler_steps
 
 
 class Agent:
@@ -115,8 +114,9 @@ class Agent:
 def load(run_dir: str | Path, checkpoint: str = "best", device: str | torch.device = "cpu",
          sampler_steps: int | None = None) -> Agent:
     """The EMA policy of a training run with its normalisation; nothing is unpickled. `sampler_steps` samples
-    with that many denoising steps instead of the run's (`diffusion.num_steps` or `ddpm.num_steps`; the same
-    weights: the noise levels the network was trained on do not depend on it).
+    with that many denoising steps per chunk instead of the run's (MPD and BESO: diffusion.num_steps, DP-T and DP-C:
+    ddpm.num_steps, the one-step MPD: consistency.sample_steps; `registry.SAMPLER_STEPS`): the same weights, as
+    the noise levels the network was trained on do not depend on it.
 
     Raises InputError for a missing or corrupt file, a checkpoint that belongs to another policy, or sampler steps
     that the policy does not take."""
@@ -135,7 +135,10 @@ def load(run_dir: str | Path, checkpoint: str = "best", device: str | torch.devi
     config_cls, _ = POLICIES[name]
     policy_config = from_dict(config_cls, config["policy"])
     if sampler_steps is not None:
-        policy_config = with_sampler_steps(policy_config, sampler_steps, f"{config_path}")
+        try:
+            policy_config = with_sampler_steps(name, policy_config, sampler_steps)
+        except ValueError as e:
+            raise InputError(f"sampler steps {sampler_steps} for {run_dir}: {e}") from e
     policy = build_policy(name, policy_config)
     ckpt = load_checkpoint(run_dir / "checkpoints" / checkpoint, training=False)
     if ckpt["state"].get("policy_name") != name:
@@ -152,16 +155,3 @@ def load(run_dir: str | Path, checkpoint: str = "best", device: str | torch.devi
     agent.step = ckpt["state"].get("step")
     return agent
 
-
-def with_sampler_steps(config: PolicyConfig, steps: int, where: str) -> PolicyConfig:
-    """`config` with its sampler's number of denoising steps set (MPD and BESO: diffusion.num_steps; DP-T and DP-C:
-    ddpm.num_steps; the one-step MPD: consistency.sample_steps). Raises InputError, naming `where`, for a policy
-    without one or steps out of its range."""
-    for section, key in (("consistency", "sample_steps"), ("diffusion", "num_steps"), ("ddpm", "num_steps")):
-        sampler = getattr(config, section, None)
-        if sampler is not None and hasattr(sampler, key):
-            try:
-                return dataclasses.replace(config, **{section: dataclasses.replace(sampler, **{key: steps})})
-            except ValueError as e:
-                raise InputError(f"{where}: sampler steps {steps}: {e}") from e
-    raise InputError(f"{where}: this policy ({type(config).__name__}) takes no sampler steps")

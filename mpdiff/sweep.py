@@ -300,7 +300,7 @@ def run_local(specs: list[RunSpec], max_parallel: int) -> list[dict]:
 
     records = []
     # `kill` stops a sweep as Ctrl-C does; Python lets only the main thread set handlers (a sweep started from
-    # a notebook's or a service's worker thread keeps the default SIGTERM)
+    # a notebook's or a service's worker thread keeps whatever SIGTERM handler the process has)
     in_main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _interrupt) if in_main else None
     try:

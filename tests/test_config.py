@@ -148,3 +148,29 @@ def test_an_override_keeps_the_policys_nested_defaults() -> None:
     assert beso.optim.betas == (0.9, 0.95) and beso.optim.warmup_steps == 1000 and beso.optim.ema_max_decay == 0.9999
     dpc = policy_config("dp_c", 4, 2, "cpu", {"ddpm.sampler": "ddim"})
     assert dpc.ddpm.num_steps == 10 and dpc.optim.weight_decay == 1e-6
+
+
+@pytest.mark.parametrize("name", ["mpd", "beso", "dp_t", "dp_c", "mpd_cm"])
+def test_setting_the_sampler_steps_changes_that_field_alone(name: str) -> None:
+    from mpdiff.policies.registry import SAMPLER_STEPS, policy_config, sampler_steps, with_sampler_steps
+
+    before = policy_config(name, 4, 2, "tiny")
+    after = with_sampler_steps(name, before, 4)
+    section, key = SAMPLER_STEPS[name]
+    assert sampler_steps(name, after) == getattr(getattr(after, section), key) == 4 != sampler_steps(name, before)
+    expected = to_dict(before)
+    expected[section][key] = 4
+    assert to_dict(after) == expected
+
+
+@pytest.mark.parametrize(("steps", "ok"), [(4, True), (5, True), (10, True), (50, True), (100, True), (1, False),
+                                           (3, False), (51, False), (60, False)])
+def test_a_ddpm_grid_that_would_start_low_in_the_chain_is_refused(steps: int, ok: bool) -> None:
+    # the leading grid starts at (n - 1) (100 // n): 80 for 5, 98 for 50, but 50 for 51 and 66 for 3
+    from mpdiff.policies.dp import DDPMConfig
+
+    if ok:
+        assert DDPMConfig(num_steps=steps).num_steps == steps
+    else:
+        with pytest.raises(ValueError, match=rf"ddpm.num_steps={steps} starts DDPM's grid at step \d+ of 100"):
+            DDPMConfig(num_steps=steps)

@@ -624,7 +624,7 @@ MODE, WIDTH = 0.5, 0.05  # x0 = +-MODE + N(0, WIDTH^2), equal weights: a sharp t
 def mixture_x0_mean(x: torch.Tensor, a: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
     """E[x0 | a x0 + s n = x] for the two-mode mixture above (each mode's Gaussian posterior, weighted by its
     responsibility): the ideal denoiser, whatever the parametrisation (DDPM: a = sqrt(abar), s = sqrt(1 - abar);
-    EDM: a = 1, s = sigma)."""
+    EDM: a = 1, s = sigma). x (B, 1); a and s broadcast to it ((B, 1) or scalars). Returns (B, 1)."""
     v = (a * WIDTH) ** 2 + s**2
     right = torch.sigmoid(2 * a * MODE * x / v)  # responsibility of +MODE: exp(-(x - aM)^2 / 2v) / (sum of both)
     post = lambda m: m + a * WIDTH**2 / v * (x - a * m)  # noqa: E731

@@ -233,12 +233,15 @@ def test_eval_samples_with_other_sampler_steps_and_records_them(run: Path, tmp_p
     agent = mpdiff.load(run, "last", sampler_steps=7)
     levels, _ = agent.policy.diffusion.levels(torch.float64)
     assert agent.policy.config.diffusion.num_steps == 7 and len(levels) == 7, levels
-    with pytest.raises(mpdiff.InputError, match=r"config.json: sampler steps 0: diffusion.num_steps must be >= 1"):
+    with pytest.raises(mpdiff.InputError, match=r"sampler steps 0 for .*: diffusion.num_steps must be >= 1"):
         mpdiff.load(run, "last", sampler_steps=0)
-    out = tmp_path / "btm.json"
-    assert main(["eval", str(run), "--task", "btm", "--episodes", "1", "--workers", "1", "--checkpoint", "last",
-                 "--sampler-steps", "2", "--latency-calls", "2", "--out", str(out), "--no-progress"]) == 0
-    assert json.loads(out.read_text())["sampler_steps"] == 2
+    own = json.loads((run / "config.json").read_text())["policy"]["diffusion"]["num_steps"]
+    for extra, steps in (["--sampler-steps", "2"], 2), ([], own):
+        out = tmp_path / f"btm{steps}.json"
+        assert main(["eval", str(run), "--task", "btm", "--episodes", "1", "--workers", "1", "--checkpoint", "last",
+                     *extra, "--latency-calls", "2", "--out", str(out), "--no-progress"]) == 0
+        result = json.loads(out.read_text())
+        assert (result["sampler_steps"], result["sampler_steps_override"]) == (steps, bool(extra)), result
 
 
 @shares_run

@@ -35,9 +35,20 @@ def test_the_route_is_the_x_bin_where_the_path_first_reaches_the_approach_line(t
     assert oa_failures.approach_route(paths["ep_0001"]) == "gap"
     assert oa_failures.approach_route(paths["ep_0002"]) is None
     np.savez(tmp_path / "r.paths.npz", **paths)
+    (tmp_path / "r.json").write_text(json.dumps({"task": "oa", "files": {"episodes": "r.episodes.jsonl",
+                                                                          "paths": "r.paths.npz"}}))
     episodes = [{"index": 0, "success": True, "contact": False}, {"index": 1, "success": True, "contact": False},
                 {"index": 2, "success": False, "contact": True}]
     (tmp_path / "r.episodes.jsonl").write_text("".join(json.dumps(e) + "\n" for e in episodes))
     s = oa_failures.summarise(tmp_path / "r.json")
     assert s["successes"] == 2 and s["episodes"] == 3 and s["contacts"] == {"l1_mid": 1}
     assert s["routes"] == {"wide left": 1, "undecided left": 0, "gap": 1, "undecided right": 0, "wide right": 0}
+
+
+def test_a_result_of_another_task_is_refused_in_one_line(tmp_path: Path, capsys, monkeypatch) -> None:
+    (tmp_path / "btm.json").write_text(json.dumps({"task": "btm"}))
+    monkeypatch.setattr("sys.argv", ["oa_failures.py", str(tmp_path / "btm.json")])
+    with pytest.raises(SystemExit) as stop:
+        oa_failures.main()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert stop.value.code == 2 and len(err) == 1 and "not an OA result" in err[0] and "'btm'" in err[0], err

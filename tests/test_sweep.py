@@ -214,12 +214,13 @@ def test_a_sweep_runs_from_a_thread_other_than_the_main_one(tmp_path: Path, caps
         except BaseException as e:  # noqa: BLE001 (reported by the assertion below)
             outcome["error"] = repr(e)
 
-    worker = threading.Thread(target=sweep)
+    before = signal.getsignal(signal.SIGTERM)
+    worker = threading.Thread(target=sweep, daemon=True)
     worker.start()
     worker.join(120)
-    assert outcome == {"rc": 1}, outcome
+    assert not worker.is_alive() and outcome == {"rc": 1}, outcome
     assert capsys.readouterr().out.splitlines()[-1] == "0 runs complete, 2 failed (started again on a restart)"
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    assert signal.getsignal(signal.SIGTERM) is before
 
 
 def test_missing_backends_say_what_to_install(tmp_path: Path, capsys, monkeypatch) -> None:

@@ -32,6 +32,7 @@ from mpdiff.eval.measure import demo_record, episode_metrics, relative_to, strea
 from mpdiff.eval.metrics import MODES_OA, mode_entropy, success_interval
 from mpdiff.eval.rollout import Episode, RolloutConfig, rollout, setpoints_per_step
 from mpdiff.io import write_bytes_atomic, write_json_atomic
+from mpdiff.policies.registry import sampler_steps as registry_sampler_steps
 from mpdiff.runtime import machine_info
 from mpdiff.tasks import TaskView, task_view
 
@@ -172,7 +173,8 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
              sampler_steps: int | None = None) -> dict:
     """Evaluate a run and write the result files (module docstring); returns the result dict.
     `out` defaults to RUN/eval/TASK.json; an existing result is replaced (with its videos) only with `force`.
-    `sampler_steps`: denoising steps per chunk instead of the run's (`mpdiff.load`)."""
+    `sampler_steps`: denoising steps per chunk instead of the run's (`mpdiff.load`); the result records the number
+    sampled with and whether it was overridden."""
     run_dir = Path(run_dir)
     agent = load(run_dir, checkpoint, device, sampler_steps=sampler_steps)
     view = task_view(cfg.task)
@@ -220,8 +222,9 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
     commit, dirty = git_commit()
     result = {
         "task": cfg.task, "policy": config["policy_name"], "preset": config["preset"], "run": str(run_dir),
-        "checkpoint": checkpoint, "training_steps": agent.step, "sampler_steps": sampler_steps, "demos": demos,
-        "seed": cfg.seed,
+        "checkpoint": checkpoint, "training_steps": agent.step, "demos": demos, "seed": cfg.seed,
+        "sampler_steps": registry_sampler_steps(config["policy_name"], agent.policy.config),
+        "sampler_steps_override": sampler_steps is not None,
         "reset_seed": cfg.reset_seed, "episodes": len(records), "workers": cfg.workers, "t_act": t_act,
         "control_hz": cfg.control_hz, "controller": cfg.controller,
         "controller_latency_s": cfg.latency_s, "ensemble_m": cfg.ensemble_m,
@@ -269,8 +272,10 @@ SUMMARY_METRICS = ("episode_length", "path_length", "instrument_energy", "instru
 def format_result(result: dict) -> str:
     """A few lines for the terminal: success with its interval, motion metrics and their ratio to the demos."""
     low, high = result["success_interval"]
-    lines = [f"{result['task']} / {result['policy']} ({result['preset']}, {result['training_steps']} steps): success "
-             f"{result['successes']}/{result['episodes']} = {result['success_rate']:.0%} "
+    sampled = (f", sampled with {result['sampler_steps']} denoising steps (not the run's)"
+               if result.get("sampler_steps_override") else "")
+    lines = [f"{result['task']} / {result['policy']} ({result['preset']}, {result['training_steps']} steps{sampled}): "
+             f"success {result['successes']}/{result['episodes']} = {result['success_rate']:.0%} "
              f"(95 % Wilson interval {low:.0%}-{high:.0%}), reset seeds {result.get('reset_seed', 1000)} + i"]
     if result["failed_episodes"]:
         lines.append(f"  {len(result['failed_episodes'])} episodes failed to run: "

@@ -66,8 +66,10 @@ class ConsistencyConfig:
             raise ValueError(f"consistency.solver must be one of {SOLVERS}, got {self.solver!r}")
         if self.boundary_sigma < 0:
             raise ValueError(f"consistency.boundary_sigma must be >= 0, got {self.boundary_sigma}")
-        if not 1 <= self.sample_steps <= self.num_levels:
-            raise ValueError(f"consistency.sample_steps must be in [1, num_levels], got {self.sample_steps}")
+        # more than num_levels - 1 steps would round two of them to the same level (and never reach the lowest)
+        if not 1 <= self.sample_steps <= self.num_levels - 1:
+            raise ValueError(f"consistency.sample_steps must be in [1, num_levels - 1 = {self.num_levels - 1}], "
+                             f"got {self.sample_steps}")
 
 
 @dataclass(frozen=True)

@@ -36,6 +36,14 @@ class DDPMConfig:
             raise ValueError(f"ddpm.sampler must be one of {SAMPLERS}, got {self.sampler!r}")
         if not 1 <= self.num_steps <= self.num_train_steps:
             raise ValueError(f"ddpm.num_steps must be in [1, num_train_steps={self.num_train_steps}]")
+        # The leading grid starts at (n - 1) (N // n): 80 of 100 for 5 steps, but 50 for 51. Sampling starts from
+        # pure noise, which is what x_t is only near t = N, so a grid that starts low is a silently broken sampler.
+        start = (self.num_steps - 1) * (self.num_train_steps // self.num_steps)
+        if start < 0.75 * self.num_train_steps:
+            raise ValueError(f"ddpm.num_steps={self.num_steps} starts DDPM's grid at step {start} of "
+                             f"{self.num_train_steps}, where x_t is far from pure noise: use a divisor of "
+                             f"{self.num_train_steps} (at least 4) or another number whose grid starts above "
+                             f"{0.75 * self.num_train_steps:g}")
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,9 @@
-"""Policy names -> (config class, policy class), and `make_policy` with the YAML profiles."""
+"""Policy names -> (config class, policy class), their sampler-steps fields, and `make_policy` with the YAML
+profiles."""
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 from mpdiff.config import dotted_to_nested as _nested
@@ -22,6 +24,14 @@ POLICIES: dict[str, tuple[type[PolicyConfig], type[Policy]]] = {
     "mpd_cm": (MPDConsistencyConfig, MPDConsistencyPolicy),  # made by `mpdiff distill` from an MPD run
 }
 PRESET_OF = {"mpd_cm": "mpd"}  # policies whose profiles are another's (the student has its teacher's sizes)
+# The config field (section, key) that holds each policy's number of denoising steps per chunk.
+SAMPLER_STEPS: dict[str, tuple[str, str]] = {
+    "mpd": ("diffusion", "num_steps"),
+    "beso": ("diffusion", "num_steps"),
+    "dp_t": ("ddpm", "num_steps"),
+    "dp_c": ("ddpm", "num_steps"),
+    "mpd_cm": ("consistency", "sample_steps"),
+}
 
 
 def _lookup(name: str) -> tuple[type[PolicyConfig], type[Policy]]:
@@ -60,3 +70,17 @@ def make_policy(name: str, obs_dim: int, action_dim: int, preset: str = "paper",
         InputError: unknown policy, preset or option, or an invalid value (names it).
     """
     return build_policy(name, policy_config(name, obs_dim, action_dim, preset, overrides))
+
+
+def sampler_steps(name: str, config: PolicyConfig) -> int:
+    """The number of denoising steps per chunk that policy `name` samples with under `config`."""
+    section, key = SAMPLER_STEPS[name]
+    return getattr(getattr(config, section), key)
+
+
+def with_sampler_steps(name: str, config: PolicyConfig, steps: int) -> PolicyConfig:
+    """`config` of policy `name` with its number of denoising steps per chunk set to `steps` (SAMPLER_STEPS).
+    Raises ValueError for steps out of the sampler's range (the sampler config's own check)."""
+    section, key = SAMPLER_STEPS[name]
+    sampler = getattr(config, section)
+    return dataclasses.replace(config, **{section: dataclasses.replace(sampler, **{key: steps})})
