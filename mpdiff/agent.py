@@ -154,4 +154,3 @@ def load(run_dir: str | Path, checkpoint: str = "best", device: str | torch.devi
     agent = Agent(policy.to(device), normalizer, spec, run_dir)
     agent.step = ckpt["state"].get("step")
     return agent
-
