@@ -283,6 +283,13 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
                     help="with --controller: the baselines' overlapping chunks averaged with ACT's temporal"
                          " ensembling, weights exp(-M i), i = 0 the oldest (ACT: 0.01; with --t-act 1 every step"
                          " re-plans, as ACT); MPD's plans are not averaged. Default: each chunk alone")
+    ev.add_argument("--coherence", type=_positive_int, default=1, metavar="N",
+                    help="draw N chunks per plan in one batched call and execute the one closest to what the"
+                         " previous plan meant for the same steps (the backward coherence of Bidirectional"
+                         " Decoding, Liu et al. 2025; BID: N 10), so that an episode keeps its way; 1: plain."
+                         " Not with --controller")
+    ev.add_argument("--coherence-decay", type=float, default=0.5, metavar="B",
+                    help="with --coherence: overlap step k weighs B^k in the distance (BID: 0.5)")
     ev.add_argument("--latency-calls", type=_positive_int, default=200, metavar="N",
                     help="batch-1 agent.act calls timed for the latency figure")
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -661,7 +668,8 @@ def _cmd_eval(args: argparse.Namespace, extra: list[str]) -> int:
     cfg = RolloutConfig(task=args.task, episodes=args.episodes, seed=args.seed, reset_seed=args.reset_seed,
                         workers=args.workers, t_act=args.t_act, control_hz=args.control_hz, videos=args.video,
                         timeout_s=args.timeout, controller=args.controller,
-                        latency_s=None if args.latency is None else args.latency / 1000, ensemble_m=args.ensemble_m)
+                        latency_s=None if args.latency is None else args.latency / 1000, ensemble_m=args.ensemble_m,
+                        coherence=args.coherence, coherence_decay=args.coherence_decay)
     result = evaluate(args.run, cfg, args.out, checkpoint=args.checkpoint, device=resolve_device(args.device),
                       progress=not args.no_progress, force=args.force, latency_calls=args.latency_calls,
                       sampler_steps=args.sampler_steps)

@@ -18,12 +18,14 @@ from envfactories import SHORT, hangs_on_second_episode, short_env
 from paths import needs_oa
 
 from mpdiff.cli import main
+from mpdiff.data.normalize import Normalizer
 from mpdiff.data.spec import DatasetSpec
 from mpdiff.envs.record import record_demos, record_episode
+from mpdiff.errors import InputError
 from mpdiff.eval.evaluate import evaluate, evaluate_demos
 from mpdiff.eval.measure import episode_metrics, linear_stream, relative_to, stream_metrics, summarise
 from mpdiff.eval.report import write_report
-from mpdiff.eval.rollout import RESET_SEED, RolloutConfig, rollout
+from mpdiff.eval.rollout import RESET_SEED, RolloutConfig, most_coherent, rollout
 from mpdiff.policies.base import PolicyConfig
 from mpdiff.tasks import task_view
 
@@ -79,6 +81,69 @@ def test_a_rollout_records_exactly_what_the_demonstrator_records() -> None:
     assert mine == theirs
     ratios = relative_to(summarise([mine]), summarise([theirs]))
     assert all(r == 1.0 for k, r in ratios.items() if not k.startswith("hr_")), ratios
+
+
+def test_most_coherent_weighs_the_overlap_by_its_decay() -> None:
+    rng = np.random.default_rng(0)
+    previous = rng.normal(size=(6, 2))  # planned 2 steps ago: its rows 2..5 are the candidates' rows 0..3
+    candidates = rng.normal(size=(5, 6, 2))
+    candidates[3, :4] = previous[2:]  # continues the previous plan exactly
+    assert most_coherent(candidates, previous, 2, 0.5) == 3
+
+    def brute(cands: np.ndarray, decay: float) -> int:  # the distance written out step by step
+        dists = []
+        for c in cands:
+            w = [decay**k for k in range(4)]
+            dists.append(sum(wk * np.sqrt(((c[k] - previous[2 + k]) ** 2).sum()) for k, wk in enumerate(w)) / sum(w))
+        return int(np.argmin(dists))
+
+    # A agrees at the first overlapping step and drifts after it, B is off at the first and agrees after it
+    a, b = previous[2:].copy(), previous[2:].copy()
+    a[1:] += [1.0, 0.0]
+    b[0] += [0.6, 0.0]
+    pair = np.stack([np.concatenate([a, np.zeros((2, 2))]), np.concatenate([b, np.zeros((2, 2))])])
+    for decay, expected in ((0.1, 0), (0.5, 1), (1.0, 1)):
+        assert most_coherent(pair, previous, 2, decay) == brute(pair, decay) == expected, decay
+    for _ in range(20):
+        cands = rng.normal(size=(7, 6, 2))
+        assert most_coherent(cands, previous, 2, 0.7) == brute(cands, 0.7)
+
+
+class CandidatesAgent:
+    """Draws, for every history, constant chunks of random values, one per copy of the history in the batch; the
+    rollout with coherence N must execute the copy nearest to the previously executed one."""
+
+    def __init__(self, spec: DatasetSpec) -> None:
+        self.spec, self.rng, self.drawn = spec, np.random.default_rng(0), []
+        self.policy = type("P", (), {"config": PolicyConfig(obs_dim=1, action_dim=4, t_obs=2, t_pred=5, t_act=3)})()
+        self.t_obs, self.device = 2, torch.device("cpu")
+        self.normalizer = Normalizer("minmax", {"action": np.zeros(4)}, {"action": np.full(4, 0.1)})
+
+    def act_batch(self, histories: list, dt_out: float | None = None, generator: object = None) -> np.ndarray:
+        values = self.rng.uniform(-0.05, 0.05, size=(len(histories), 1, 4))
+        self.drawn.append(values[:, 0])
+        return np.repeat(values, 5, axis=1)
+
+
+def test_a_rollout_with_coherence_executes_the_chunk_nearest_to_its_previous_plan() -> None:
+    spec = DatasetSpec(dt=0.1, obs_keys=("left_pd_state", "right_pd_state"), action_key="action")
+    agent = CandidatesAgent(spec)
+    ep = rollout(agent, RolloutConfig(task="btm", episodes=1, workers=1, coherence=4), progress=False,
+                 make_env=short_env)[0]
+    executed = ep.arrays()["action"][::3]  # one row per plan: each executes 3 constant actions
+    assert len(agent.drawn) == len(executed) == 10 and all(d.shape == (4, 4) for d in agent.drawn)
+    np.testing.assert_array_equal(executed[0], agent.drawn[0][0])  # the first plan of an episode: its first draw
+    for prev, drawn, chosen in zip(executed[:-1], agent.drawn[1:], executed[1:], strict=True):
+        nearest = drawn[np.argmin(np.linalg.norm(drawn - prev, axis=1))]
+        np.testing.assert_array_equal(chosen, nearest)
+    plain = CandidatesAgent(spec)
+    rollout(plain, RolloutConfig(task="btm", episodes=1, workers=1), progress=False, make_env=short_env)
+    assert all(d.shape == (1, 4) for d in plain.drawn)
+    for bad in ({"coherence": 0}, {"coherence": 2, "controller": True}, {"coherence": 2, "coherence_decay": 0.0}):
+        with pytest.raises(InputError, match="--coherence"):
+            RolloutConfig(task="btm", **bad)
+    with pytest.raises(InputError, match="leaves no overlap"):
+        rollout(agent, RolloutConfig(task="btm", episodes=1, workers=1, coherence=2, t_act=5), progress=False)
 
 
 def _shrunk(src: Path, dst: Path, positions: tuple[str, ...], velocities: tuple[str, ...] = ()) -> Path:

@@ -253,6 +253,26 @@ def test_mpd_edm_preconditioning_skips_through_the_prodmp_fit_of_the_noisy_chunk
         mpdiff.make_policy("mpd", obs_dim=2, action_dim=2, preset="tiny", overrides={"precond": "karras"})
 
 
+def test_beso_trajectory_preconditioning_drops_the_skip_of_the_noisy_chunk() -> None:
+    # precond trajectory: D = F (c_skip 0, c_out 1), as MPD's; edm: D = c_skip x + c_out F. With the head zeroed
+    # F = 0, so D is 0 and c_skip x, c_skip = sigma_data^2 / (sigma^2 + sigma_data^2).
+    sigma = torch.tensor([0.05, 0.5, 2.0])
+    for precond in ("edm", "trajectory"):
+        policy = mpdiff.make_policy("beso", obs_dim=2, action_dim=2, preset="tiny", overrides={"precond": precond})
+        policy.eval()
+        torch.manual_seed(0)
+        x, obs = torch.randn(3, policy.config.horizon, 2), torch.randn(3, policy.config.t_obs, 2)
+        torch.nn.init.zeros_(policy.net.head.weight)
+        torch.nn.init.zeros_(policy.net.head.bias)
+        sd = policy.config.diffusion.sigma_data
+        with torch.no_grad():
+            denoised = policy.denoise(x, sigma, policy.encode(obs))
+        c_skip = sd**2 / (sigma**2 + sd**2) if precond == "edm" else torch.zeros(3)
+        torch.testing.assert_close(denoised, c_skip[:, None, None] * x)
+    with pytest.raises(ValueError, match="precond must be one of"):
+        mpdiff.make_policy("beso", obs_dim=2, action_dim=2, preset="tiny", overrides={"precond": "karras"})
+
+
 def test_adaln_gates_start_closed_and_the_batched_conditions_carry_the_modulation() -> None:
     # net.adaln (DiT's adaLN-Zero): each block's self-attention and MLP branches are scaled by gates regressed from
     # the condition, zero at init, so only cross-attention acts until the modulation has learnt something.

@@ -123,10 +123,10 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:
     tmp.replace(path)
 
 
-def _latency(agent: Agent, history: dict[str, np.ndarray], dt_out: float | None, calls: int) -> dict:
+def _latency(agent: Agent, history: dict[str, np.ndarray], dt_out: float | None, calls: int, batch: int) -> dict:
     g = torch.Generator(device=agent.device).manual_seed(0)
-    return time_calls(lambda: agent.act(history, dt_out=dt_out, generator=g), calls=calls, warmup=min(20, calls),
-                      device=agent.device)
+    return time_calls(lambda: agent.act_batch([history] * batch, dt_out=dt_out, generator=g), calls=calls,
+                      warmup=min(20, calls), device=agent.device)
 
 
 def episode_records(episodes: list[Episode], view: TaskView, t_act: int, per_step: int | None,
@@ -151,9 +151,11 @@ def episode_records(episodes: list[Episode], view: TaskView, t_act: int, per_ste
     return records, paths
 
 
-def policy_latency(agent: Agent, episode: Episode, view: TaskView, per_step: int | None, calls: int) -> dict | None:
-    """Batch-1 latency (ms) of the agent on the first t_obs + 1 rows of an episode, also of the dense call with
-    per_step; None when the episode is too short."""
+def policy_latency(agent: Agent, episode: Episode, view: TaskView, per_step: int | None, calls: int,
+                   batch: int = 1) -> dict | None:
+    """Latency (ms) of one plan of the agent on the first t_obs + 1 rows of an episode (batch: the chunks drawn
+    per plan, RolloutConfig.coherence), also of the dense call with per_step; None when the episode is too
+    short."""
     history = {k: np.stack(v) for k, v in episode.rows.items() if k in agent.spec.stored_keys}
     history = {k: v[: agent.t_obs + 1] for k, v in history.items()} if history else None
     if not history or len(next(iter(history.values()))) < agent.t_obs:
@@ -161,9 +163,9 @@ def policy_latency(agent: Agent, episode: Episode, view: TaskView, per_step: int
     # A camera policy's frames: their content does not change the time, their size is the task camera's
     frames = np.full((agent.t_obs + 1, CAMERA_SIZE, CAMERA_SIZE, 3), 128, np.uint8)
     history |= {k: frames for k in agent.spec.image_keys}
-    latency = {"batch": 1, **_latency(agent, history, None, calls)}
+    latency = {"batch": batch, **_latency(agent, history, None, calls, batch)}
     if per_step is not None:
-        latency["dense"] = _latency(agent, history, view.dt / per_step, calls)
+        latency["dense"] = _latency(agent, history, view.dt / per_step, calls, batch)
     return latency
 
 
@@ -217,7 +219,7 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
     summary_ok = summarise([r["metrics"] for r in records if "metrics" in r and r["success"]])
     relative_ok = relative_to(summary_ok, demos["metrics"]) if "metrics" in demos and summary_ok else None
 
-    latency = policy_latency(agent, episodes[0], view, per_step, latency_calls)
+    latency = policy_latency(agent, episodes[0], view, per_step, latency_calls, cfg.coherence)
     task = mode_summary(records)
     commit, dirty = git_commit()
     result = {
@@ -228,6 +230,7 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
         "reset_seed": cfg.reset_seed, "episodes": len(records), "workers": cfg.workers, "t_act": t_act,
         "control_hz": cfg.control_hz, "controller": cfg.controller,
         "controller_latency_s": cfg.latency_s, "ensemble_m": cfg.ensemble_m,
+        "coherence": cfg.coherence, "coherence_decay": cfg.coherence_decay,
         "late_plans": sum(r["late_plans"] for r in records),
         "git_commit": commit, "git_dirty": dirty, "machine": machine_info(agent.device),
         "success_rate": rate, "success_interval": [low, high], "successes": successes,
@@ -298,7 +301,9 @@ def format_result(result: dict) -> str:
     if result.get("latency_ms"):
         lat = result["latency_ms"]
         machine = result["machine"]
-        lines.append(f"  latency (batch 1, agent.act): median {lat['median_ms']:.1f} ms, p95 {lat['p95_ms']:.1f} ms "
+        batch = lat.get("batch", 1)
+        call = "agent.act" if batch == 1 else f"agent.act_batch, {batch} chunks per plan"
+        lines.append(f"  latency (batch {batch}, {call}): median {lat['median_ms']:.1f} ms, p95 {lat['p95_ms']:.1f} ms "
                      f"on {machine['cpu']}, torch threads {machine['torch_threads']}, load average "
                      f"{machine.get('load_average')}")
     if "error" in (result.get("demos") or {}):

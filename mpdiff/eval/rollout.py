@@ -10,6 +10,10 @@ on.
 
 With `control_hz`, every chunk is also sampled at that rate (MPD re-decodes its ProDMP, the baselines interpolate
 linearly) and each control step follows those setpoints (`env.set_path`), as a real robot's controller would.
+
+With `coherence` N > 1, every plan draws N chunks in the same batched call and executes the one that agrees best
+with what the previous plan meant for the same steps (`most_coherent`: the backward coherence of Bidirectional
+Decoding, Liu et al. 2025), so that an episode keeps the way it chose while every episode still draws its own.
 """
 
 from __future__ import annotations
@@ -47,6 +51,8 @@ class RolloutConfig:
     controller: bool = False  # execute through mpdiff.deploy.Controller on a simulated clock (see _Loop)
     latency_s: float | None = None  # with the controller: simulate this inference time (None: each call's real one)
     ensemble_m: float | None = None  # with the controller: the baselines' chunks averaged (ACT's temporal ensembling)
+    coherence: int = 1  # chunks drawn per plan, the most coherent with the previous plan executed (1: plain)
+    coherence_decay: float = 0.5  # the weight of overlap step k in `most_coherent` is decay^k (BID's beta)
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -61,6 +67,10 @@ class RolloutConfig:
             raise InputError(f"--latency: needs --controller and must be >= 0, got {self.latency_s * 1000:g} ms")
         if self.ensemble_m is not None and (not self.controller or self.ensemble_m < 0):
             raise InputError(f"--ensemble-m: needs --controller and must be >= 0, got {self.ensemble_m:g}")
+        if self.coherence < 1 or (self.coherence > 1 and self.controller):
+            raise InputError(f"--coherence: must be >= 1 and cannot go with --controller, got {self.coherence}")
+        if not 0 < self.coherence_decay <= 1:
+            raise InputError(f"--coherence-decay: must be in (0, 1], got {self.coherence_decay:g}")
 
 
 @dataclass
@@ -99,6 +109,24 @@ class _Slot:
         self.obs: dict[str, np.ndarray] | None = None  # current observation (before the next action)
         self.history: dict[str, list] = {}
         self.controller = None  # with RolloutConfig.controller: this episode's mpdiff.deploy.Controller
+        self.plan: np.ndarray | None = None  # with RolloutConfig.coherence: the last executed chunk, (T, D) normalised
+
+
+def most_coherent(candidates: np.ndarray, previous: np.ndarray, shift: int, decay: float) -> int:
+    """The index of the candidate chunk closest to the previous plan where they overlap (BID's backward coherence).
+
+    Args:
+        candidates: (N, T, D) chunks for the steps t .. t + T - 1, in normalised units.
+        previous: (T, D) the previous plan, made `shift` steps earlier, so its row shift + k is candidates' row k.
+        shift: steps executed since the previous plan, 1 <= shift < T.
+        decay: the weight of overlap row k is decay^k, normalised over the T - shift overlapping rows.
+    Returns:
+        argmin_n sum_k w_k |candidates[n, k] - previous[shift + k]|.
+    """
+    overlap = previous.shape[0] - shift
+    weights = decay ** np.arange(overlap)
+    dist = np.linalg.norm(candidates[:, :overlap] - previous[None, shift:], axis=-1) @ (weights / weights.sum())
+    return int(np.argmin(dist))
 
 
 def _history(slot: _Slot) -> dict[str, np.ndarray]:
@@ -130,6 +158,9 @@ def rollout(agent: Agent, cfg: RolloutConfig, *, progress: bool = True, make_env
         raise InputError(f"--t-act: must be in [1, t_pred = {policy_cfg.t_pred}], got {t_act}")
     if abs(spec.dt - view.dt) > 1e-9:
         raise InputError(f"the run was trained at dt = {spec.dt} s but task {cfg.task} steps at {view.dt} s")
+    if cfg.coherence > 1 and t_act >= policy_cfg.t_pred:
+        raise InputError(f"--coherence: a chunk of {policy_cfg.t_pred} steps executed {t_act} at a time leaves no "
+                         "overlap with the next plan to compare")
     per_step = setpoints_per_step(cfg.control_hz, view.dt)
     loop = _Loop(agent, cfg, view, t_act, per_step, make_env, on_chunk, on_episode, progress)
     try:
@@ -223,7 +254,7 @@ class _Loop:
                 raise InputError(f"task {self.cfg.task} does not observe {', '.join(missing)}, which the run's policy"
                                  f" reads (observations here: {', '.join(sorted(obs))}); evaluate the run on the task"
                                  " it was trained for")
-            slot.obs = obs
+            slot.obs, slot.plan = obs, None
             start = self.view.commanded(obs)
             slot.history = {k: [np.asarray(obs[k], np.float64)] * self.keep for k in spec.stored_keys
                             if k != spec.action_key}
@@ -260,18 +291,32 @@ class _Loop:
             paths.append(dense)
         return np.stack(chunks), (np.stack(paths) if self.per_step is not None else None)
 
+    def _planned(self, active: list[_Slot]) -> tuple[np.ndarray, np.ndarray | None]:
+        """One batched prediction of cfg.coherence chunks per active slot, the most coherent kept: (B, T, D) chunks
+        at the control steps and, with control_hz, (B, T * per_step, D) setpoints."""
+        n, per_step = self.cfg.coherence, self.per_step
+        histories = [h for h in (_history(s) for s in active) for _ in range(n)]
+        dt_out = None if per_step is None else self.view.dt / per_step
+        out = self.agent.act_batch(histories, dt_out=dt_out, generator=self.generator)
+        out = out.reshape(len(active), n, *out.shape[1:])
+        steps = out if per_step is None else out[:, :, per_step - 1::per_step]
+        key, keep = self.agent.spec.action_key, [0] * len(active)
+        for i, slot in enumerate(active if n > 1 else []):
+            normalised = self.agent.normalizer.normalize(key, steps[i].reshape(*steps.shape[1:3], -1))
+            if slot.plan is not None:
+                keep[i] = most_coherent(normalised, slot.plan, self.t_act, self.cfg.coherence_decay)
+            slot.plan = normalised[keep[i]]
+        rows = np.arange(len(active))
+        return steps[rows, keep], (None if per_step is None else out[rows, keep])
+
     def advance(self, active: list[_Slot]) -> None:
         """One batched prediction for the active slots (or one plan each through the controller), then t_act
         steps of each in its worker."""
         per_step, t_act = self.per_step, self.t_act
         if self.cfg.controller:
             chunks, paths = self._streamed(active)
-        elif per_step is None:
-            chunks, paths = self.agent.act_batch([_history(s) for s in active], generator=self.generator), None
         else:
-            dense = self.agent.act_batch([_history(s) for s in active], dt_out=self.view.dt / per_step,
-                                         generator=self.generator)
-            chunks, paths = dense[:, per_step - 1::per_step], dense
+            chunks, paths = self._planned(active)
         if self.on_chunk is not None:
             self.on_chunk(self.workers)
         pending = []

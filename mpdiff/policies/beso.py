@@ -2,6 +2,8 @@
 
 EDM preconditioning D(x; sigma) = c_skip x + c_out F(c_in x, c_noise, obs), with F the causal transformer and a
 linear head on every action token; the t_obs - 1 past actions are denoised too, and the last t_pred are returned.
+`precond: trajectory` takes MPD's c_skip = 0 and c_out = 1 instead, so that F predicts the clean chunk itself at
+every noise level: BESO is then MPD without the ProDMP.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from mpdiff.diffusion.score import LOSS_WEIGHTINGS, DiffusionConfig, ScoreDiffusion
+from mpdiff.diffusion.score import LOSS_WEIGHTINGS, SCALINGS, DiffusionConfig, ScoreDiffusion
 from mpdiff.nets.conditions import Cond, conditions_by_level
 from mpdiff.nets.encoders import make_encoder
 from mpdiff.nets.transformer import CausalTransformer, TransformerConfig
@@ -25,6 +27,7 @@ class BESOConfig(PolicyConfig):
     predict_past: bool = True
     diffusion: DiffusionConfig = field(default_factory=lambda: DiffusionConfig(num_steps=5))
     loss_weighting: str = "none"  # none: MSE of D (the MPD authors' code); edm: lambda = 1 / c_out^2 (EDM, BESO)
+    precond: str = "edm"  # edm: EDM's c_skip and c_out (BESO); trajectory: c_skip 0, c_out 1 (MPD's)
     net: TransformerConfig = field(default_factory=TransformerConfig)
     optim: OptimConfig = field(
         default_factory=lambda: OptimConfig(betas=(0.9, 0.95), warmup_steps=1000, ema_max_decay=0.9999))
@@ -33,6 +36,8 @@ class BESOConfig(PolicyConfig):
         super().__post_init__()
         if self.loss_weighting not in LOSS_WEIGHTINGS:
             raise ValueError(f"loss_weighting must be one of {LOSS_WEIGHTINGS}, got {self.loss_weighting!r}")
+        if self.precond not in SCALINGS:
+            raise ValueError(f"precond must be one of {sorted(SCALINGS)}, got {self.precond!r}")
 
 
 class BESOPolicy(Policy):
@@ -43,7 +48,7 @@ class BESOPolicy(Policy):
     def __init__(self, config: BESOConfig) -> None:
         super().__init__(config)
         c = config
-        self.diffusion = ScoreDiffusion(c.diffusion, "edm", c.loss_weighting)
+        self.diffusion = ScoreDiffusion(c.diffusion, c.precond, c.loss_weighting)
         self.encoder = make_encoder("tokens", c.obs_dim, c.t_obs, c.images)
         self.net = CausalTransformer(c.net, c.action_dim, self.encoder.out_dim * (c.t_obs // c.cond_tokens),
                                      c.cond_tokens, c.horizon, c.action_dim, readout="all",
