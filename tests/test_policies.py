@@ -273,6 +273,30 @@ def test_beso_trajectory_preconditioning_drops_the_skip_of_the_noisy_chunk() -> 
         mpdiff.make_policy("beso", obs_dim=2, action_dim=2, preset="tiny", overrides={"precond": "karras"})
 
 
+@pytest.mark.parametrize("name", ["dp_t", "dp_c"])
+def test_diffusion_policy_sample_prediction_regresses_and_samples_the_clean_chunk(
+        name: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    # ddpm.prediction sample: the network's output is x0. A network that returns the clean chunk has zero loss, and
+    # the DDPM sampler fed its x0 at every step (turned into noise by eps_from_x0) ends on exactly that chunk.
+    policy = mpdiff.make_policy(name, obs_dim=3, action_dim=2, preset="tiny",
+                                overrides={"ddpm": {"prediction": "sample", "num_steps": 5}}).eval()
+    c = policy.config
+    torch.manual_seed(0)
+    batch = {"obs": torch.randn(4, 3, 3), "action": torch.rand(4, c.window, 2) * 1.8 - 0.9,  # within the clip
+             "init_pos": torch.zeros(4, 2), "init_vel": torch.zeros(4, 2)}
+    clean = batch["action"][:, -c.horizon:]
+    monkeypatch.setattr(policy.net, "forward", lambda x, t, state, cond=None: clean[: len(x)])
+    assert policy.compute_loss(batch).item() == 0.0
+    chunk = policy.predict(batch["obs"], batch["init_pos"], batch["init_vel"],
+                           generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(chunk, clean[:, -c.t_pred:], rtol=1e-5, atol=1e-5)
+    epsilon = mpdiff.make_policy(name, obs_dim=3, action_dim=2, preset="tiny")
+    monkeypatch.setattr(epsilon.net, "forward", lambda x, t, state, cond=None: clean[: len(x)])
+    assert epsilon.compute_loss(batch).item() > 0.1  # the reference's target is the noise
+    with pytest.raises(ValueError, match="ddpm.prediction must be one of"):
+        mpdiff.make_policy(name, obs_dim=3, action_dim=2, preset="tiny", overrides={"ddpm": {"prediction": "v"}})
+
+
 def test_adaln_gates_start_closed_and_the_batched_conditions_carry_the_modulation() -> None:
     # net.adaln (DiT's adaLN-Zero): each block's self-attention and MLP branches are scaled by gates regressed from
     # the condition, zero at init, so only cross-attention acts until the modulation has learnt something.

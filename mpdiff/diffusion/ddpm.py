@@ -57,6 +57,13 @@ class DDPMSchedule:
         return [i * ratio for i in reversed(range(num_inference_steps))]
 
 
+def eps_from_x0(x_t: Tensor, x0: Tensor, abar_t: Tensor) -> Tensor:
+    """The noise eps = (x_t - sqrt(abar_t) x0) / sqrt(1 - abar_t) that takes x0 to x_t, for x_t and x0 (B, ...) and
+    abar_t (B,): what a network that predicts x0 (Diffusion Policy's prediction_type "sample") gives the samplers."""
+    abar_t = append_dims(abar_t.to(x_t.dtype), x_t.dim())
+    return (x_t - abar_t.sqrt() * x0) / (1 - abar_t).sqrt()
+
+
 def _x0_from_eps(x_t: Tensor, eps: Tensor, abar_t: float, clip_sample: float | None) -> Tensor:
     x0 = (x_t - math.sqrt(1 - abar_t) * eps) / math.sqrt(abar_t)
     return x0.clamp(-clip_sample, clip_sample) if clip_sample is not None else x0

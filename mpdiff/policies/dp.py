@@ -1,6 +1,8 @@
 """Diffusion Policy (Chi et al. 2023) baselines as the MPD paper configures them (reference-mpd.md §4.2, §4.3):
 discrete-time DDPM with epsilon prediction, on a causal transformer (DP-T) or a 1-D conditional U-Net (DP-C).
-Both denoise the t_obs - 1 past actions too and return the last t_pred.
+Both denoise the t_obs - 1 past actions too and return the last t_pred. `ddpm.prediction: sample` makes the
+network predict the clean chunk instead (Diffusion Policy's prediction_type "sample"), as MPD's and BESO's with
+`precond: trajectory` do.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from mpdiff.diffusion.ddpm import DDPMSchedule, sample_ddim, sample_ddpm
+from mpdiff.diffusion.ddpm import DDPMSchedule, eps_from_x0, sample_ddim, sample_ddpm
 from mpdiff.nets.conditions import Cond, conditions_by_level
 from mpdiff.nets.encoders import make_encoder
 from mpdiff.nets.transformer import CausalTransformer, TransformerConfig
@@ -20,6 +22,7 @@ from mpdiff.nets.unet1d import ConditionalUnet1D, UNetConfig
 from mpdiff.policies.base import OptimConfig, Policy, PolicyConfig, interpolate_linear
 
 SAMPLERS = ("ddpm", "ddim")
+PREDICTIONS = ("epsilon", "sample")
 
 
 @dataclass(frozen=True)
@@ -30,10 +33,13 @@ class DDPMConfig:
     num_steps: int = 5  # inference steps ("leading" spacing: 80, 60, 40, 20, 0)
     sampler: str = "ddpm"  # ddpm (ancestral, the reference) | ddim (deterministic)
     clip_sample: float | None = 1.0  # clip the predicted x0 to [-c, c]; None disables
+    prediction: str = "epsilon"  # what the network predicts: epsilon (the reference) | sample (the clean chunk x0)
 
     def __post_init__(self) -> None:
         if self.sampler not in SAMPLERS:
             raise ValueError(f"ddpm.sampler must be one of {SAMPLERS}, got {self.sampler!r}")
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"ddpm.prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
         if not 1 <= self.num_steps <= self.num_train_steps:
             raise ValueError(f"ddpm.num_steps must be in [1, num_train_steps={self.num_train_steps}]")
         # The leading grid starts at (n - 1) (N // n): 80 of 100 for 5 steps, but 50 for 51. Sampling starts from
@@ -80,8 +86,12 @@ class DiffusionPolicy(Policy):
 
     def eps(self, x: Tensor, t: Tensor, state: Tensor, cond: Cond | None = None) -> Tensor:
         """Predicted noise (B, H, D) for x_t (B, H, D) at integer steps t (B,), encoded observations state; `cond`
-        the network's condition for (t, state) when precomputed."""
-        return self.net(x, t.to(x.dtype), state, cond=cond)
+        the network's condition for (t, state) when precomputed. With ddpm.prediction "sample" the network's x0
+        is turned into the noise that takes it to x_t."""
+        out = self.net(x, t.to(x.dtype), state, cond=cond)
+        if self.config.ddpm.prediction == "epsilon":
+            return out
+        return eps_from_x0(x, out, self.schedule.alphas_cumprod.to(x.device)[t])
 
     def _eps_model(self, state: Tensor) -> Callable[[Tensor, Tensor], Tensor]:
         """eps(x_t, t) for one sampling run with the observations fixed: the network's conditions of every
@@ -97,7 +107,8 @@ class DiffusionPolicy(Policy):
                           device=target.device)
         noise = self._noise(target.shape, target, generator)
         x_t = self.schedule.add_noise(target, noise, t)
-        return F.mse_loss(self.eps(x_t, t, state), noise)
+        wanted = noise if c.ddpm.prediction == "epsilon" else target
+        return F.mse_loss(self.net(x_t, t.to(x_t.dtype), state), wanted)
 
     def _sample(self, state: Tensor, init_pos: Tensor, init_vel: Tensor, times: Tensor | None,
                 generator: torch.Generator | None) -> Tensor:
