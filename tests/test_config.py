@@ -80,6 +80,8 @@ def test_obstacle_avoidance_presets_follow_the_authors(policy: str, preset: str)
         assert p["obs_tokens"] == "steps" and p["diffusion"]["sigma_max"] == 10.0
     if policy == "dp_t":  # 50 DDPM steps on OA's two-way decisions at cpu (learning.md 1.6g), the paper's 5 elsewhere
         assert p["ddpm"]["num_steps"] == (50 if preset == "cpu" else 5)
+    if policy == "beso":  # the clean chunk as the target at cpu (learning.md 1.6h), EDM's preconditioning elsewhere
+        assert p["precond"] == ("trajectory" if preset == "cpu" else "edm")
     if not (policy == "mpd" and preset == "cpu"):  # the dataset and the loop as the authors' for the others
         assert (cfg.dataset.pad_start, cfg.dataset.pad_end, cfg.train.grad_clip) == (0, 0, 0.0)
     assert cfg.train.steps == {"paper": 50000, "cpu": 40000, "tiny": 200}[preset]
