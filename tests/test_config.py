@@ -80,6 +80,7 @@ def test_obstacle_avoidance_presets_follow_the_authors(policy: str, preset: str)
         assert p["obs_tokens"] == "steps" and p["diffusion"]["sigma_max"] == 10.0
     if policy == "dp_t":  # 50 DDPM steps on OA's two-way decisions at cpu (learning.md 1.6g), the paper's 5 elsewhere
         assert p["ddpm"]["num_steps"] == (50 if preset == "cpu" else 5)
+        assert p["ddpm"]["prediction"] == ("sample" if preset == "cpu" else "epsilon")  # the clean chunk (1.6h)
     if policy == "beso":  # the clean chunk as the target at cpu (learning.md 1.6h), EDM's preconditioning elsewhere
         assert p["precond"] == ("trajectory" if preset == "cpu" else "edm")
     if not (policy == "mpd" and preset == "cpu"):  # the dataset and the loop as the authors' for the others

@@ -10,11 +10,12 @@
 #     whole observation history (obs_tokens flat) and without the ProDMP's start in it, a LayerNorm on its memory,
 #     no dropout, lr 5e-4 with Adam betas (0.9, 0.95), gradients clipped at norm 1, windows padded as on BTM
 #     (2 copies of the first step, 11 of the last), and noise levels for the scale of the chunks (sigma in
-#     [0.01, 2], training median 0.14, 5 Euler steps). BESO regresses on the clean chunk as MPD does (precond
-#     trajectory: c_skip 0, c_out 1; with EDM's preconditioning its transformer averages the ways, learning.md
-#     1.6h). DP-T samples with 50 DDPM steps: at the paper's 5 even the ideal model of a two-way decision puts
-#     15 % of its samples between the ways (learning.md 1.6g). The measurements: docs/experiments/learning.md
-#     (1.6d-1.6h); the U-Net MPD that preceded it: docs/experiments/obstacle-avoidance.md.
+#     [0.01, 2], training median 0.14, 5 Euler steps). BESO and DP-T regress on the clean chunk as MPD does
+#     (BESO precond trajectory: c_skip 0, c_out 1; DP-T ddpm prediction sample): on EDM's target and on the noise
+#     their transformers average the ways (learning.md 1.6h). DP-T samples with 50 DDPM steps: at the paper's 5
+#     even the ideal model of a two-way decision puts 15 % of its samples between the ways (learning.md 1.6g).
+#     The measurements: docs/experiments/learning.md (1.6d-1.6h); the U-Net MPD that preceded it:
+#     docs/experiments/obstacle-avoidance.md.
 oa:
   policy:
     mpd:
@@ -30,7 +31,7 @@ oa:
         data: {pad_start: 2, pad_end: 11}
         train: {grad_clip: 1.0}
       beso: {t_act: 6, precond: trajectory}
-      dp_t: {t_act: 6, ddpm: {num_steps: 50}}
+      dp_t: {t_act: 6, ddpm: {num_steps: 50, prediction: sample}}
       dp_c: {t_act: 6}
   train:
     cpu: {steps: 40000, eval_every: 2000, eval_episodes: 48}
