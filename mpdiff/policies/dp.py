@@ -76,7 +76,8 @@ class DPCConfig(PolicyConfig):
 
 
 class DiffusionPolicy(Policy):
-    """Epsilon-prediction DDPM on the action chunk; `self.eps(x_t, t, state)` is the network."""
+    """DDPM on the action chunk; `self.eps(x_t, t, state)` is the network's noise prediction (or the noise of its
+    clean-chunk prediction, with ddpm.prediction "sample")."""
 
     config: DPTConfig | DPCConfig
 
