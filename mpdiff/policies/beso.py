@@ -3,7 +3,7 @@
 EDM preconditioning D(x; sigma) = c_skip x + c_out F(c_in x, c_noise, obs), with F the causal transformer and a
 linear head on every action token; the t_obs - 1 past actions are denoised too, and the last t_pred are returned.
 `precond: trajectory` takes MPD's c_skip = 0 and c_out = 1 instead, so that F predicts the clean chunk itself at
-every noise level: BESO is then MPD without the ProDMP.
+every noise level, the target MPD's network has (there through the ProDMP).
 """
 
 from __future__ import annotations
