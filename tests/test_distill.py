@@ -211,3 +211,39 @@ def test_a_tasks_refinements_of_mpd_apply_to_its_one_step_form(tmp_path: Path) -
     mpd, _ = resolve_config(str(data), "mpd", "cpu", task="btm")
     cm, _ = resolve_config(str(data), "mpd_cm", "cpu", task="btm")
     assert mpd.policy["t_act"] == cm.policy["t_act"] == 6  # presets/tasks.yaml: btm, cpu, mpd
+
+
+def test_direct_distillation_regresses_one_call_onto_the_teachers_whole_sampler_from_the_same_noise(
+        teacher: Path) -> None:
+    """consistency.method=direct: the loss is the distance between the student's and the teacher's `predict` for
+    the same generator (each draws its unit noise first), computed here through the public calls; a few
+    gradient steps lower it, and only one-step sampling is allowed."""
+    from mpdiff.config import from_dict
+    from mpdiff.data.toy import bimodal_batch
+    from mpdiff.distill import distill_config
+    from mpdiff.policies.registry import POLICIES, build_policy
+
+    cfg = distill_config(teacher, overrides={"consistency.method": "direct"})
+    student = build_policy("mpd_cm", from_dict(POLICIES["mpd_cm"][0], cfg.policy))
+    initialise_from_teacher(student)
+    c = student.config
+    batch = bimodal_batch(16, c.t_obs, c.t_pred, c.dt, torch.Generator().manual_seed(0))
+    obs, pos, vel = batch["obs"], batch["init_pos"], batch["init_vel"]
+    with torch.no_grad():
+        loss = student.compute_loss(batch, generator=torch.Generator().manual_seed(1))
+    aim = student.teacher().predict(obs, pos, vel, generator=torch.Generator().manual_seed(1))
+    out = student.predict(obs, pos, vel, generator=torch.Generator().manual_seed(1))
+    assert loss.item() > 1e-6  # the teacher's 3 steps are not its first call
+    assert loss.item() == pytest.approx((out - aim).pow(2).mean().item(), rel=1e-4)
+    optimiser = torch.optim.Adam(student.net.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(20):
+        loss = student.compute_loss(batch, generator=torch.Generator().manual_seed(1))
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        losses.append(loss.item())
+    assert np.isfinite(losses).all() and losses[-1] < 0.5 * losses[0]
+    with pytest.raises(ValueError, match="1 step"):
+        mpdiff.make_policy("mpd_cm", obs_dim=2, action_dim=2, preset="tiny",
+                           overrides={"consistency.method": "direct", "consistency.sample_steps": 2})

@@ -105,9 +105,11 @@ class ScoreDiffusion:
         return levels, self.scalings(levels)[3]
 
     def sample(self, denoise: Callable[[Tensor, Tensor], Tensor], shape: tuple[int, ...], like: Tensor,
-               generator: torch.Generator | None) -> Tensor:
-        """Integrate from unit noise times sigma_max (shape, on like's device and dtype) down to sigma = 0 with
-        the configured sampler; `denoise(x, sigma)` is D."""
+               generator: torch.Generator | None, noise: Tensor | None = None) -> Tensor:
+        """Integrate from unit noise times sigma_max (shape, on like's device and dtype; `noise`, if given, is that
+        unit noise) down to sigma = 0 with the configured sampler; `denoise(x, sigma)` is D."""
         sigmas = self.config.sigmas()
-        x = torch.randn(shape, generator=generator, device=like.device, dtype=like.dtype) * sigmas[0].item()
+        if noise is None:
+            noise = torch.randn(shape, generator=generator, device=like.device, dtype=like.dtype)
+        x = noise * sigmas[0].item()
         return get_sampler(self.config.sampler)(denoise, x, sigmas, generator=generator)

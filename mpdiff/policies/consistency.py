@@ -20,6 +20,11 @@ run (`consistency.teacher`) when the loss first needs it, so `mpdiff train --res
 Consistency training (`consistency.method: training`, Song et al. 2023 §5) needs no teacher: the ODE step is
 replaced by its unbiased estimate from the demonstrated chunk itself, x_n = target + sigma_n eps with the same eps
 as x_{n+1}, so the student learns from scratch (`mpdiff train --policy mpd_cm --consistency.method=training`).
+
+Direct distillation (`consistency.method: direct`; Luhman & Luhman 2021, "knowledge distillation") skips the
+levels in between: the student's one call f(sigma_max eps, sigma_max) is regressed onto the teacher's whole
+sampler (its configured steps, deterministic) started from the same eps, so its target is exact rather than
+bootstrapped from the target network; each step costs the teacher's num_steps network calls.
 """
 
 from __future__ import annotations
@@ -36,7 +41,7 @@ from mpdiff.nets.conditions import Cond, conditions_by_level
 from mpdiff.policies.mpd import MPDConfig, MPDPolicy
 
 SOLVERS = ("euler", "heun")
-METHODS = ("distillation", "training")
+METHODS = ("distillation", "training", "direct")
 _TEACHERS: dict[tuple[str, str], MPDPolicy] = {}  # (run, checkpoint) -> the loaded teacher
 
 
@@ -44,7 +49,8 @@ _TEACHERS: dict[tuple[str, str], MPDPolicy] = {}  # (run, checkpoint) -> the loa
 class ConsistencyConfig:
     """Consistency distillation of an MPD teacher (`mpdiff distill` fills `teacher`), or consistency training."""
 
-    method: str = "distillation"  # distillation (from `teacher`) | training (from scratch, no teacher)
+    method: str = "distillation"  # distillation (from `teacher`) | training (from scratch, no teacher) | direct
+    # (from `teacher`: one call from sigma_max onto the teacher's whole sampler from the same noise)
     teacher: str = ""  # the teacher's run directory (an MPD run)
     teacher_checkpoint: str = "last"
     num_levels: int = 18  # N noise levels (Karras, rho 7) from sigma_min to sigma_max for the ODE steps
@@ -70,6 +76,9 @@ class ConsistencyConfig:
         if not 1 <= self.sample_steps <= self.num_levels - 1:
             raise ValueError(f"consistency.sample_steps must be in [1, num_levels - 1 = {self.num_levels - 1}], "
                              f"got {self.sample_steps}")
+        if self.method == "direct" and self.sample_steps != 1:
+            raise ValueError(f"consistency.sample_steps: a direct distillation trains only the call from sigma_max, "
+                             f"so it samples in 1 step, got {self.sample_steps}")
 
 
 @dataclass(frozen=True)
@@ -152,6 +161,8 @@ class MPDConsistencyPolicy(MPDPolicy):
             self.update_target()
         target = batch["action"][:, -self.config.t_pred:]
         pos, vel = batch["init_pos"], batch["init_vel"]
+        if self.config.consistency.method == "direct":
+            return self._direct_loss(target, state, pos, vel, generator)
         B = target.shape[0]
         n = torch.randint(0, len(self.levels) - 1, (B,), generator=generator, device=target.device)
         sigma, sigma_up = self.levels[n].to(target.dtype), self.levels[n + 1].to(target.dtype)
@@ -166,8 +177,19 @@ class MPDConsistencyPolicy(MPDPolicy):
         out, _ = self.consistency(x_up, sigma_up, state, pos, vel)
         return (out - aim).pow(2).mean()
 
-    def _sample_params(self, state: Tensor, init_pos: Tensor, init_vel: Tensor,
-                       generator: torch.Generator | None) -> tuple[Tensor, Tensor]:
+    def _direct_loss(self, target: Tensor, state: Tensor, init_pos: Tensor, init_vel: Tensor,
+                     generator: torch.Generator | None) -> Tensor:
+        """Mean squared distance (in trajectory space) of f(sigma_max eps, sigma_max) from the teacher's sampled
+        chunk for the same unit noise eps (B, t_pred, D); target only gives the shape."""
+        noise = torch.randn(target.shape, generator=generator, device=target.device, dtype=target.dtype)
+        with torch.no_grad():
+            aim, _ = self.teacher()._sample_params(state, init_pos, init_vel, None, noise)
+        sigma_max = self.sample_levels[0].to(target.dtype)
+        out, _ = self.consistency(noise * sigma_max, sigma_max.expand(target.shape[0]), state, init_pos, init_vel)
+        return (out - aim).pow(2).mean()
+
+    def _sample_params(self, state: Tensor, init_pos: Tensor, init_vel: Tensor, generator: torch.Generator | None,
+                       noise: Tensor | None = None) -> tuple[Tensor, Tensor]:
         c, d = self.config, self.config.diffusion
         levels = self.sample_levels.to(state.dtype)
         # For one call the plain condition is faster than the batched, absorbed one (interleaved A/B: cpu 4.4
@@ -177,7 +199,10 @@ class MPDConsistencyPolicy(MPDPolicy):
         shape = (state.shape[0], c.t_pred, c.action_dim)
         chunk = params = None
         for sigma in levels.tolist():
-            eps = torch.randn(shape, generator=generator, device=state.device, dtype=state.dtype)
+            if noise is not None and chunk is None:  # the given unit noise starts the first call
+                eps = noise
+            else:
+                eps = torch.randn(shape, generator=generator, device=state.device, dtype=state.dtype)
             # multistep sampling (Song et al. 2023, Alg. 1): re-noise the last estimate to the next level
             x = eps * sigma if chunk is None else chunk + eps * (sigma**2 - d.sigma_min**2) ** 0.5
             s = torch.full((shape[0],), sigma, device=state.device, dtype=state.dtype)

@@ -156,9 +156,10 @@ class MPDPolicy(Policy):
         chunk, params = self._sample_params(state, init_pos, init_vel, generator)
         return chunk if times is None else self.prodmp.decode(params, init_pos, init_vel, times=times)
 
-    def _sample_params(self, state: Tensor, init_pos: Tensor, init_vel: Tensor,
-                       generator: torch.Generator | None) -> tuple[Tensor, Tensor]:
-        """The sampled chunk (B, t_pred, D) and its ProDMP parameters (B, P)."""
+    def _sample_params(self, state: Tensor, init_pos: Tensor, init_vel: Tensor, generator: torch.Generator | None,
+                       noise: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """The sampled chunk (B, t_pred, D) and its ProDMP parameters (B, P); `noise` (B, t_pred, D), if given, is
+        the unit noise the sampler starts from (times sigma_max)."""
         c = self.config
         levels, c_noise = self.diffusion.levels(state.dtype)
         conds = conditions_by_level(self.net, levels, c_noise, self._state(state, init_pos, init_vel))
@@ -169,7 +170,7 @@ class MPDPolicy(Policy):
             chunk, final_params = self.denoise(x, sigma, state, init_pos, init_vel, conds.get(sigma[0].item()))
             return chunk
 
-        chunk = self.diffusion.sample(denoise, (state.shape[0], c.t_pred, c.action_dim), state, generator)
+        chunk = self.diffusion.sample(denoise, (state.shape[0], c.t_pred, c.action_dim), state, generator, noise)
         # The schedule ends at sigma = 0, where every sampler returns the last denoised estimate: that ProDMP.
         return chunk, final_params
 
