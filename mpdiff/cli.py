@@ -413,8 +413,10 @@ def _add_distill(sub: argparse._SubParsersAction) -> None:
                     " EMA target network and the distance between the decoded trajectories. The student's run has"
                     " the teacher's data, split, network sizes and checkpoint selection, starts from the teacher's"
                     " weights, and works with mpdiff eval, report, train --resume and mpdiff.load. Further"
-                    " --section.key=value overrides: train.* the loop, consistency.* the distillation (num_levels,"
-                    " target_decay, solver euler|heun, sample_steps), any other policy field (e.g. --optim.lr=5e-5).",
+                    " --section.key=value overrides: train.* the loop, consistency.* the distillation (method"
+                    " distillation|direct: direct regresses the student's one call from sigma_max onto the teacher's"
+                    " whole sampler from the same noise; num_levels, target_decay, solver euler|heun, sample_steps),"
+                    " any other policy field (e.g. --optim.lr=5e-5).",
         epilog="examples:\n  mpdiff distill runs/btm-mpd --out runs/btm-mpd-1step\n"
                "  mpdiff eval runs/btm-mpd-1step --task btm --episodes 100\n"
                "  mpdiff distill runs/btm-mpd --out runs/btm-mpd-1step   # again: resumes it")
