@@ -407,16 +407,18 @@ def _add_backend(parser: argparse.ArgumentParser) -> None:
 
 def _add_distill(sub: argparse._SubParsersAction) -> None:
     di = sub.add_parser(
-        "distill", formatter_class=_Formatter, help="a one-step MPD from a trained MPD run (consistency distillation)",
-        description="Consistency distillation of a trained MPD run into a student (policy mpd_cm) that samples a"
-                    " chunk in one network call: the teacher's probability-flow ODE between adjacent noise levels, an"
-                    " EMA target network and the distance between the decoded trajectories. The student's run has"
+        "distill", formatter_class=_Formatter, help="a one-step MPD from a trained MPD run (distillation)",
+        description="Distillation of a trained MPD run into a student (policy mpd_cm) that samples a chunk in one"
+                    " network call. By default (consistency.method direct) the student's call from sigma_max is"
+                    " regressed onto the teacher's whole sampler started from the same noise; with"
+                    " --consistency.method=distillation it is consistency distillation: the teacher's probability-flow"
+                    " ODE between adjacent noise levels and an EMA target network. Either way the distance is taken"
+                    " between the decoded trajectories. The student's run has"
                     " the teacher's data, split, network sizes and checkpoint selection, starts from the teacher's"
                     " weights, and works with mpdiff eval, report, train --resume and mpdiff.load. Further"
                     " --section.key=value overrides: train.* the loop, consistency.* the distillation (method"
-                    " distillation|direct: direct regresses the student's one call from sigma_max onto the teacher's"
-                    " whole sampler from the same noise; num_levels, target_decay, solver euler|heun, sample_steps),"
-                    " any other policy field (e.g. --optim.lr=5e-5).",
+                    " direct|distillation; for distillation num_levels, target_decay, solver euler|heun,"
+                    " sample_steps), any other policy field (e.g. --optim.lr=5e-5).",
         epilog="examples:\n  mpdiff distill runs/btm-mpd --out runs/btm-mpd-1step\n"
                "  mpdiff eval runs/btm-mpd-1step --task btm --episodes 100\n"
                "  mpdiff distill runs/btm-mpd --out runs/btm-mpd-1step   # again: resumes it")

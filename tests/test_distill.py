@@ -98,7 +98,7 @@ def test_the_consistency_loss_trains_and_validation_leaves_the_target_alone(teac
     from mpdiff.distill import distill_config
     from mpdiff.policies.registry import POLICIES, build_policy
 
-    cfg = distill_config(teacher)
+    cfg = distill_config(teacher, overrides={"consistency.method": "distillation"})
     student = build_policy("mpd_cm", from_dict(POLICIES["mpd_cm"][0], cfg.policy))
     initialise_from_teacher(student)
     c = student.config
@@ -223,7 +223,8 @@ def test_direct_distillation_regresses_one_call_onto_the_teachers_whole_sampler_
     from mpdiff.distill import distill_config
     from mpdiff.policies.registry import POLICIES, build_policy
 
-    cfg = distill_config(teacher, overrides={"consistency.method": "direct"})
+    cfg = distill_config(teacher)  # direct is mpdiff distill's default
+    assert cfg.policy["consistency"]["method"] == "direct"
     student = build_policy("mpd_cm", from_dict(POLICIES["mpd_cm"][0], cfg.policy))
     initialise_from_teacher(student)
     c = student.config

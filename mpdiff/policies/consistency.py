@@ -1,4 +1,5 @@
-"""One-step MPD: consistency distillation of a trained MPD (issue 21; Song et al. 2023, FODMP's recipe for MPD).
+"""One-step MPD: a trained MPD distilled into one network call (issue 21): consistency distillation (Song et al.
+2023, FODMP's recipe for MPD), consistency training, or direct distillation (`mpdiff distill`'s default, below).
 
 The student f(x, sigma) maps a noisy chunk at any level straight to a clean ProDMP trajectory, so sampling is one
 network call: f(sigma_max eps, sigma_max). It has MPD's network and ProDMP head; its parameters are
