@@ -83,7 +83,9 @@ def test_obstacle_avoidance_presets_follow_the_authors(policy: str, preset: str)
         assert p["ddpm"]["prediction"] == ("sample" if preset == "cpu" else "epsilon")  # the clean chunk (1.6h)
     if policy == "beso":  # the clean chunk as the target at cpu (learning.md 1.6h), EDM's preconditioning elsewhere
         assert p["precond"] == ("trajectory" if preset == "cpu" else "edm")
-    if not (policy == "mpd" and preset == "cpu"):  # the dataset and the loop as the authors' for the others
+    if policy == "dp_t" and preset == "cpu":  # padded windows: it stopped short of the line without (1.6h)
+        assert (cfg.dataset.pad_start, cfg.dataset.pad_end, cfg.train.grad_clip) == (2, 11, 0.0)
+    elif not (policy == "mpd" and preset == "cpu"):  # the dataset and the loop as the authors' for the others
         assert (cfg.dataset.pad_start, cfg.dataset.pad_end, cfg.train.grad_clip) == (0, 0, 0.0)
     assert cfg.train.steps == {"paper": 50000, "cpu": 40000, "tiny": 200}[preset]
     assert p["t_act"] == (6 if preset == "cpu" else 12)

@@ -14,6 +14,7 @@
 #     (BESO precond trajectory: c_skip 0, c_out 1; DP-T ddpm prediction sample): on EDM's target and on the noise
 #     their transformers average the ways (learning.md 1.6h). DP-T samples with 50 DDPM steps: at the paper's 5
 #     even the ideal model of a two-way decision puts 15 % of its samples between the ways (learning.md 1.6g).
+#     DP-T's windows are padded as MPD's: without, its clean-chunk model stopped 10 mm short of the line (1.6h).
 #     The measurements: docs/experiments/learning.md (1.6d-1.6h); the U-Net MPD that preceded it:
 #     docs/experiments/obstacle-avoidance.md.
 oa:
@@ -31,7 +32,7 @@ oa:
         data: {pad_start: 2, pad_end: 11}
         train: {grad_clip: 1.0}
       beso: {t_act: 6, precond: trajectory}
-      dp_t: {t_act: 6, ddpm: {num_steps: 50, prediction: sample}}
+      dp_t: {t_act: 6, ddpm: {num_steps: 50, prediction: sample}, data: {pad_start: 2, pad_end: 11}}
       dp_c: {t_act: 6}
   train:
     cpu: {steps: 40000, eval_every: 2000, eval_episodes: 48}
