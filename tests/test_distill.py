@@ -29,6 +29,19 @@ def _write_demos(folder: Path, num: int = 6, steps: int = 40) -> Path:
     return folder
 
 
+def _adam_losses(student: torch.nn.Module, batch: dict, steps: int) -> list[float]:
+    """The loss of the same batch and draws over `steps` Adam steps (lr 1e-3) of the student's network."""
+    optimiser = torch.optim.Adam(student.net.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(steps):
+        loss = student.compute_loss(batch, generator=torch.Generator().manual_seed(1))
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        losses.append(loss.item())
+    return losses
+
+
 @pytest.fixture(scope="module")
 def teacher(tmp_path_factory: pytest.TempPathFactory) -> Path:
     base = tmp_path_factory.mktemp("distill")
@@ -180,14 +193,7 @@ def test_consistency_training_regresses_onto_the_target_network_at_the_noised_de
         aim, _ = student.consistency(target + append_dims(sigma, 3) * eps, sigma, state, pos, vel, net=student.target)
         out, _ = student.consistency(target + append_dims(sigma_up, 3) * eps, sigma_up, state, pos, vel)
     assert loss.item() == pytest.approx((out - aim).pow(2).mean().item(), rel=1e-5)
-    optimiser = torch.optim.Adam(student.net.parameters(), lr=1e-3)
-    losses = []
-    for _ in range(30):
-        loss = student.compute_loss(batch, generator=torch.Generator().manual_seed(1))
-        optimiser.zero_grad()
-        loss.backward()
-        optimiser.step()
-        losses.append(loss.item())
+    losses = _adam_losses(student, batch, 30)
     assert np.isfinite(losses).all() and losses[-1] < losses[0]
     with pytest.raises(mpdiff.errors.InputError, match="no teacher"):  # a distillation still needs its teacher
         mpdiff.make_policy("mpd_cm", obs_dim=2, action_dim=2, preset="tiny").compute_loss(batch)
@@ -236,14 +242,7 @@ def test_direct_distillation_regresses_one_call_onto_the_teachers_whole_sampler_
     out = student.predict(obs, pos, vel, generator=torch.Generator().manual_seed(1))
     assert loss.item() > 1e-6  # the teacher's 3 steps are not its first call
     assert loss.item() == pytest.approx((out - aim).pow(2).mean().item(), rel=1e-4)
-    optimiser = torch.optim.Adam(student.net.parameters(), lr=1e-3)
-    losses = []
-    for _ in range(20):
-        loss = student.compute_loss(batch, generator=torch.Generator().manual_seed(1))
-        optimiser.zero_grad()
-        loss.backward()
-        optimiser.step()
-        losses.append(loss.item())
+    losses = _adam_losses(student, batch, 20)
     assert np.isfinite(losses).all() and losses[-1] < 0.5 * losses[0]
     with pytest.raises(ValueError, match="1 step"):
         mpdiff.make_policy("mpd_cm", obs_dim=2, action_dim=2, preset="tiny",
