@@ -48,7 +48,7 @@ _TEACHERS: dict[tuple[str, str], MPDPolicy] = {}  # (run, checkpoint) -> the loa
 
 @dataclass(frozen=True)
 class ConsistencyConfig:
-    """Consistency distillation of an MPD teacher (`mpdiff distill` fills `teacher`), or consistency training."""
+    """Distillation of an MPD teacher (`mpdiff distill` fills `teacher` and picks `direct`), or consistency training."""
 
     method: str = "distillation"  # distillation (from `teacher`) | training (from scratch, no teacher) | direct
     # (from `teacher`: one call from sigma_max onto the teacher's whole sampler from the same noise)
@@ -158,8 +158,8 @@ class MPDConsistencyPolicy(MPDPolicy):
         return x_next
 
     def _loss(self, batch: dict[str, Tensor], state: Tensor, generator: torch.Generator | None) -> Tensor:
-        if torch.is_grad_enabled():  # a training step (validation must not move the target)
-            self.update_target()
+        if torch.is_grad_enabled() and self.config.consistency.method != "direct":  # a training step (validation
+            self.update_target()  # must not move the target); the direct loss has no target network
         target = batch["action"][:, -self.config.t_pred:]
         pos, vel = batch["init_pos"], batch["init_vel"]
         if self.config.consistency.method == "direct":
