@@ -389,8 +389,8 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
 def _add_backend(parser: argparse.ArgumentParser) -> None:
     """The options of `sweep` and `bench` that say where and how the runs go."""
     parser.add_argument("--backend", default="local", choices=("local", "ray", "slurm"),
-                        help="local: a process pool on this machine; ray: one Ray task per run (a local instance, or"
-                             " --address); slurm: one array job per run through submitit")
+                        help="local: --max-parallel processes on this machine, one per run; ray: one Ray task per run"
+                             " (a local instance, or --address); slurm: one array job per run through submitit")
     parser.add_argument("--address", default=None, metavar="ADDR", help="Ray cluster to join (ray backend)")
     parser.add_argument("--max-parallel", type=_positive_int, default=None, metavar="K",
                         help="runs at the same time (default: one per core)")

@@ -295,8 +295,11 @@ def _say(record: dict) -> str:
 
 
 def run_local(specs: list[RunSpec], max_parallel: int) -> list[dict]:
-    """Each run in a process of a pool of `max_parallel` (spawned, so that no torch state is shared)."""
+    """Each run in a process of its own (spawned, so that no torch state is shared), `max_parallel` at a time.
+    Not a multiprocessing Pool: its workers are daemons, which may not start the environment workers that
+    checkpoint selection and evaluation use."""
     import multiprocessing as mp
+    from multiprocessing.connection import wait
 
     records = []
     # `kill` stops a sweep as Ctrl-C does; Python lets only the main thread set handlers (a sweep started from
@@ -306,30 +309,54 @@ def run_local(specs: list[RunSpec], max_parallel: int) -> list[dict]:
     try:
         if max_parallel == 1:
             return [_print(run_guarded(s)) for s in specs]
-        # A Pool, not a ProcessPoolExecutor: terminating it stops the workers, so that a sweep stopped by a signal
-        # stops its runs too (they resume from their checkpoints) instead of leaving them to go on alone.
-        pool = mp.get_context("spawn").Pool(max_parallel, initializer=_quiet_worker)
+        context, todo, running = mp.get_context("spawn"), list(specs), {}
         try:
-            for record in pool.imap_unordered(run_guarded, specs):
-                records.append(_print(record))
+            while todo or running:
+                while todo and len(running) < max_parallel:
+                    spec = todo.pop(0)
+                    (Path(spec.run_dir) / "sweep-error.json").unlink(missing_ok=True)  # a stale one is no answer
+                    name = f"mpdiff-{spec.task}-{spec.policy}-seed{spec.seed}"
+                    process = context.Process(target=_run_child, args=(spec,), name=name)
+                    process.start()
+                    running[process.sentinel] = (process, spec)
+                for sentinel in wait(list(running)):
+                    process, spec = running.pop(sentinel)
+                    process.join()
+                    records.append(_print(_child_record(spec, process.exitcode)))
         finally:
-            pool.terminate()
-            pool.join()
+            # a sweep stopped by a signal stops its runs too (they resume from their checkpoints) instead of
+            # leaving them to go on alone
+            for process, _ in running.values():
+                process.terminate()
+            for process, _ in running.values():
+                process.join()
     finally:
         if in_main:
             signal.signal(signal.SIGTERM, previous)
     return records
 
 
-def _interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt(f"signal {signum}")
-
-
-def _quiet_worker() -> None:
-    """A pool worker leaves Ctrl-C to the sweep, and ends on the pool's SIGTERM as a normal exit would (no
-    traceback, its semaphores released, where a plain SIGTERM leaves Python warning of leaked ones)."""
+def _run_child(spec: RunSpec) -> None:
+    """A run's process: leaves Ctrl-C to the sweep, and ends on the sweep's SIGTERM as a normal exit would (no
+    traceback, its semaphores released and its environment workers stopped, where a plain SIGTERM leaves Python
+    warning of leaked ones)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _exit_130)
+    run_guarded(spec)
+
+
+def _child_record(spec: RunSpec, exitcode: int | None) -> dict:
+    """What a run's process left: its sweep.json, its sweep-error.json, or (killed, e.g. out of memory) a record
+    of its exit code."""
+    run = Path(spec.run_dir)
+    for name in ("sweep.json", "sweep-error.json"):
+        if (run / name).exists():
+            return json.loads((run / name).read_text())
+    return {"spec": dataclasses.asdict(spec), "error": f"the run's process ended with exit code {exitcode}"}
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
 
 
 def _exit_130(signum: int, frame: object) -> None:

@@ -179,6 +179,18 @@ def test_a_stopped_sweep_stops_its_parallel_runs(how: str, tmp_path: Path) -> No
 
 @needs_oa
 @shares_reference
+def test_runs_side_by_side_give_the_serial_results(reference, tmp_path: Path) -> None:
+    """Two runs at a time, each evaluated in environment worker processes of its own (a run's process must be
+    allowed children: a multiprocessing Pool's daemonic workers failed here on their first evaluation)."""
+    grid, expected = reference
+    out = tmp_path / "parallel"
+    assert main(["sweep", str(grid), "--out", str(out), "--max-parallel", "2", "--threads", "1", "--no-progress"]) == 0
+    assert not list(out.glob("*/*/*/*/sweep-error.json"))
+    assert_same(outcome(out), expected, "two runs at a time against one at a time")
+
+
+@needs_oa
+@shares_reference
 def test_the_ray_backend_gives_the_local_results(reference, tmp_path: Path) -> None:
     pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'mpdiff[ray]')")
     grid, expected = reference
