@@ -346,13 +346,18 @@ def _run_child(spec: RunSpec) -> None:
 
 
 def _child_record(spec: RunSpec, exitcode: int | None) -> dict:
-    """What a run's process left: its sweep.json, its sweep-error.json, or (killed, e.g. out of memory) a record
-    of its exit code."""
+    """What a run's process left: its sweep.json or its sweep-error.json; a process killed before it could write
+    either (out of memory, say) gets a sweep-error.json with its exit code, so that a restart tries it again."""
+    from mpdiff.io import write_json_atomic
+
     run = Path(spec.run_dir)
     for name in ("sweep.json", "sweep-error.json"):
         if (run / name).exists():
             return json.loads((run / name).read_text())
-    return {"spec": dataclasses.asdict(spec), "error": f"the run's process ended with exit code {exitcode}"}
+    record = {"spec": dataclasses.asdict(spec), "error": f"the run's process ended with exit code {exitcode}"}
+    run.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(run / "sweep-error.json", record)
+    return record
 
 
 def _interrupt(signum: int, frame: object) -> None:

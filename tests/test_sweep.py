@@ -17,7 +17,7 @@ from paths import OA, needs_oa
 
 from mpdiff.cli import main
 from mpdiff.errors import InputError
-from mpdiff.sweep import _check_same_settings, expand, grid_yaml, load_grid, merge_grids
+from mpdiff.sweep import _check_same_settings, _child_record, expand, grid_yaml, load_grid, merge_grids
 
 GRID = """name: small
 tasks: [oa]
@@ -212,6 +212,17 @@ def test_a_failing_run_is_recorded_and_the_others_go_on(tmp_path: Path, capsys) 
         run = tmp_path / "out" / "oa" / policy / "n8" / "seed0"
         assert "bogus" in json.loads((run / "sweep-error.json").read_text())["error"]
         assert not (run / "sweep.json").exists()
+
+
+def test_a_run_whose_process_was_killed_is_recorded_as_failed(tmp_path: Path) -> None:
+    # a run's process killed before it wrote a record (out of memory, say) must still leave one: the sweep's
+    # summary reads every run's sweep.json or sweep-error.json
+    spec = expand(load_grid(write_grid(tmp_path / "g.yaml")), tmp_path / "out", {"oa": OA}, threads=1)[0]
+    record = _child_record(spec, -9)
+    assert "exit code -9" in record["error"]
+    assert json.loads((Path(spec.run_dir) / "sweep-error.json").read_text()) == json.loads(json.dumps(record))
+    (Path(spec.run_dir) / "sweep.json").write_text(json.dumps({"done": True}))
+    assert _child_record(spec, 0) == {"done": True}  # a complete run's own record wins
 
 
 def test_a_sweep_runs_from_a_thread_other_than_the_main_one(tmp_path: Path, capsys) -> None:
