@@ -43,6 +43,10 @@ log = logging.getLogger(__name__)
 PLOT_EVERY_S = 30.0  # loss.png is redrawn at most this often while training runs
 
 
+# Validation, selection and inference stay float32 whatever the training precision.
+PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """The training loop's own settings; the optimiser's hyperparameters live in the policy config (optim)."""
@@ -58,6 +62,7 @@ class TrainConfig:
     grad_clip: float = 0.0  # max gradient norm (0: off, as the reference)
     obs_noise: float = 0.0  # std of a random offset added to each window's whole observation history (normalised)
     deviation_windows: int = 256  # validation windows sampled for the start/end-point deviation
+    precision: str = "fp32"  # the networks' products in training: "fp32", or "bf16" autocast (PRECISIONS)
 
     def __post_init__(self) -> None:
         for name in ("steps", "log_every", "eval_episodes"):
@@ -69,6 +74,8 @@ class TrainConfig:
         for name in ("grad_clip", "obs_noise"):
             if getattr(self, name) < 0:
                 raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"train.precision must be one of {sorted(PRECISIONS)}, got {self.precision!r}")
         if not 0.0 <= self.eval_min_entropy <= 1.0:
             raise ValueError(f"train.eval_min_entropy must be in [0, 1], got {self.eval_min_entropy}")
 
@@ -379,6 +386,7 @@ class Trainer:
                             if self.val_demos else None)
         # -- policy, EMA, optimiser, schedule
         self.policy = build_policy(cfg.policy_name, pcfg).to(device)
+        self.policy.train_dtype = PRECISIONS[tc.precision]
         self.ema = make_ema(self.policy)
         o = self.policy.config.optim
         # fused: one kernel over all parameters instead of a loop of small ones (about 10 % of a CPU step for DP-C)

@@ -247,3 +247,32 @@ def test_obs_noise_shifts_each_windows_history_by_one_offset(tmp_path: Path) -> 
     assert 0.02 < float(shift[:, 0].std()) < 0.08
     for key in ("action", "init_pos", "init_vel"):
         torch.testing.assert_close(noisy[key], clean[key], rtol=0, atol=0)
+
+
+@needs_oa
+@pytest.mark.parametrize("name", ["mpd", "beso", "dp_t", "dp_c"])
+def test_bf16_precision_autocasts_the_networks_in_training_only(tmp_path: Path, name: str) -> None:
+    # train.precision "bf16": the networks' products run in bf16 in training mode, so the loss moves by rounding
+    # only; the weights, their gradients and everything in eval mode (validation, selection, predict) stay fp32.
+    from mpdiff.train import Trainer
+
+    cfg, demos = resolve_config(str(OA), name, "tiny", task="oa", num_demos=4, overrides={"train.precision": "bf16"})
+    trainer = Trainer(cfg, tmp_path / "run", demos=demos, device=torch.device("cpu"), eval_hook=None)
+    policy, batch = trainer.policy, trainer.next_batch()
+    assert policy.train_dtype == torch.bfloat16
+
+    def loss(dtype: torch.dtype, training: bool) -> torch.Tensor:
+        policy.train_dtype = dtype
+        policy.train(training)
+        return policy.compute_loss(batch, generator=torch.Generator().manual_seed(3)).detach()
+
+    fp32, bf16 = loss(torch.float32, True), loss(torch.bfloat16, True)
+    assert bf16.dtype == torch.float32 and float(bf16) != float(fp32)
+    assert abs(float(bf16) / float(fp32) - 1) < 0.05
+    assert float(loss(torch.bfloat16, False)) == float(loss(torch.float32, False))
+    policy.train()
+    trainer.optimise(batch)
+    assert all(p.dtype == torch.float32 and p.grad.dtype == torch.float32
+               for p in policy.parameters() if p.grad is not None)
+    with pytest.raises(ValueError, match="train.precision"):
+        resolve_config(str(OA), name, "tiny", task="oa", num_demos=4, overrides={"train.precision": "fp16"})

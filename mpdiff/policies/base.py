@@ -166,6 +166,15 @@ class Policy(nn.Module):
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__()
         self.config = config
+        # The dtype of the networks' products in training mode (train.precision); not saved with the weights.
+        self.train_dtype: torch.dtype = torch.float32
+
+    def autocast(self, x: Tensor) -> contextlib.AbstractContextManager:
+        """bf16 autocast of the products in a network or encoder call when training with train.precision
+        "bf16"; off otherwise. The callers return float32: preconditioning, the ProDMP decode and the loss never
+        run in bf16, and inference is always float32."""
+        on = self.training and self.train_dtype != torch.float32
+        return torch.autocast(x.device.type, dtype=self.train_dtype, enabled=on)
 
     # -- checks ---------------------------------------------------------------------------------------------
 
@@ -245,7 +254,8 @@ class Policy(nn.Module):
         """The network's observation condition: (B, t_obs, O') tokens, (B, 1, t_obs O') with obs_tokens "flat",
         or (B, O') for DP-C. Frames are scaled to [0, 1] and cropped to images.crop: at random in training mode
         (one crop per sample, from `generator`), centred otherwise."""
-        state = self._encode(obs, images, generator)
+        with self.autocast(obs):
+            state = self._encode(obs, images, generator).float()
         return state.flatten(1)[:, None] if self.config.obs_tokens == "flat" and state.dim() == 3 else state
 
     def _encode(self, obs: Tensor, images: dict[str, Tensor] | None, generator: torch.Generator | None) -> Tensor:

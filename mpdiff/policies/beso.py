@@ -57,7 +57,11 @@ class BESOPolicy(Policy):
     def denoise(self, x: Tensor, sigma: Tensor, state: Tensor, cond: Cond | None = None) -> Tensor:
         """D(x; sigma) for x (B, H, D), sigma (B,), state (B, t_obs, O') -> (B, H, D); `cond` is the network's
         precomputed condition for (sigma, state), if any."""
-        return self.diffusion.denoise(lambda x_in, c_noise: self.net(x_in, c_noise, state, cond=cond), x, sigma)
+        def net(x_in: Tensor, c_noise: Tensor) -> Tensor:
+            with self.autocast(x_in):
+                return self.net(x_in, c_noise, state, cond=cond).float()
+
+        return self.diffusion.denoise(net, x, sigma)
 
     def _loss(self, batch: dict[str, Tensor], state: Tensor, generator: torch.Generator | None) -> Tensor:
         c = self.config

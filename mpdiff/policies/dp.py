@@ -89,7 +89,8 @@ class DiffusionPolicy(Policy):
         """Predicted noise (B, H, D) for x_t (B, H, D) at integer steps t (B,), encoded observations state; `cond`
         the network's condition for (t, state) when precomputed. With ddpm.prediction "sample" the network's x0
         is turned into the noise that takes it to x_t."""
-        out = self.net(x, t.to(x.dtype), state, cond=cond)
+        with self.autocast(x):
+            out = self.net(x, t.to(x.dtype), state, cond=cond).float()
         if self.config.ddpm.prediction == "epsilon":
             return out
         return eps_from_x0(x, out, self.schedule.alphas_cumprod.to(x.device)[t])
@@ -109,7 +110,9 @@ class DiffusionPolicy(Policy):
         noise = self._noise(target.shape, target, generator)
         x_t = self.schedule.add_noise(target, noise, t)
         wanted = noise if c.ddpm.prediction == "epsilon" else target
-        return F.mse_loss(self.net(x_t, t.to(x_t.dtype), state), wanted)
+        with self.autocast(x_t):
+            out = self.net(x_t, t.to(x_t.dtype), state).float()
+        return F.mse_loss(out, wanted)
 
     def _sample(self, state: Tensor, init_pos: Tensor, init_vel: Tensor, times: Tensor | None,
                 generator: torch.Generator | None) -> Tensor:

@@ -131,7 +131,9 @@ class MPDPolicy(Policy):
             state = self._state(state, init_pos, init_vel)
         c_skip, c_out, c_in, c_noise = self.diffusion.scalings(sigma)
         net = self.net if net is None else net
-        params = append_dims(c_out, 2) * net(append_dims(c_in, x.dim()) * x, c_noise, state, cond=cond)
+        with self.autocast(x):
+            out = net(append_dims(c_in, x.dim()) * x, c_noise, state, cond=cond).float()
+        params = append_dims(c_out, 2) * out
         if self.config.precond == "edm":  # the skip lives in parameter space, so D stays a ProDMP
             params = params + append_dims(c_skip, 2) * self.prodmp.fit(x, init_pos, init_vel)
         return params
