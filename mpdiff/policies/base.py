@@ -173,8 +173,9 @@ class Policy(nn.Module):
         """bf16 autocast of the products in a network or encoder call when training with train.precision
         "bf16"; off otherwise. The callers return float32: preconditioning, the ProDMP decode and the loss never
         run in bf16, and inference is always float32."""
-        on = self.training and self.train_dtype != torch.float32
-        return torch.autocast(x.device.type, dtype=self.train_dtype, enabled=on)
+        if not self.training or self.train_dtype == torch.float32:
+            return contextlib.nullcontext()  # not even a disabled autocast: inference pays nothing for it
+        return torch.autocast(x.device.type, dtype=self.train_dtype)
 
     # -- checks ---------------------------------------------------------------------------------------------
 
