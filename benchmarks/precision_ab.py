@@ -2,8 +2,8 @@
 
     python benchmarks/precision_ab.py POLICY PRESET [--blocks 5] [--threads 1] [--encoder-only]
 
-On the authors' obstacle-avoidance data (../shared/data/obstacle_avoidance), one fixed batch of the preset's size
-and fixed noise: `compute_loss` + `backward` with the policy's `train_dtype` float32, then bfloat16, alternating,
+On the authors' obstacle-avoidance data (../shared/data/obstacle_avoidance), one fixed batch of the preset's size,
+fixed noise and dropout masks: `compute_loss` + `backward` with the policy's `train_dtype` float32, then bfloat16, alternating,
 after two warm-up steps of each. Prints the median step time of each, their ratio, and both losses (bf16 moves
 the loss by rounding only). Both variants see the same load, so the ratio holds on a busy machine where the times
 do not. --encoder-only times the camera encoder (ResNet-18 with spatial softmax, nets/resnet.py) alone at the
@@ -55,6 +55,7 @@ def main() -> None:
         else:
             policy.train_dtype = dtype
             policy.zero_grad(set_to_none=True)
+            torch.manual_seed(0)  # the same dropout masks in every step
             loss = policy.compute_loss(batch, generator=torch.Generator().manual_seed(0))
         loss.backward()
         return float(loss.detach())

@@ -264,6 +264,7 @@ def test_bf16_precision_autocasts_the_networks_in_training_only(tmp_path: Path, 
     def loss(dtype: torch.dtype, training: bool) -> torch.Tensor:
         policy.train_dtype = dtype
         policy.train(training)
+        torch.manual_seed(0)  # the same dropout masks, should the preset have dropout
         return policy.compute_loss(batch, generator=torch.Generator().manual_seed(3)).detach()
 
     fp32, bf16 = loss(torch.float32, True), loss(torch.bfloat16, True)
