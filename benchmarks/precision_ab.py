@@ -3,11 +3,12 @@
     python benchmarks/precision_ab.py POLICY PRESET [--blocks 5] [--threads 1] [--encoder-only]
 
 On the authors' obstacle-avoidance data (../shared/data/obstacle_avoidance), one fixed batch of the preset's size,
-fixed noise and dropout masks: `compute_loss` + `backward` with the policy's `train_dtype` float32, then bfloat16, alternating,
-after two warm-up steps of each. Prints the median step time of each, their ratio, and both losses (bf16 moves
-the loss by rounding only). Both variants see the same load, so the ratio holds on a busy machine where the times
-do not. --encoder-only times the camera encoder (ResNet-18 with spatial softmax, nets/resnet.py) alone at the
-preset's images settings: random frames at its crop size, batch size, loss the mean square of its features.
+fixed noise and dropout masks: `compute_loss` + `backward` with the policy's `train_dtype` float32, then
+bfloat16, alternating, after two warm-up steps of each. Prints the median step time of each, their ratio, and both
+losses (bf16 moves the loss by rounding only). Both variants see the same load, so the ratio holds on a busy
+machine where the times do not. --encoder-only times the camera encoder (ResNet-18 with spatial softmax,
+nets/resnet.py) alone at the preset's images settings: random frames at its crop size, batch size, loss the mean
+square of its features.
 """
 
 import argparse
