@@ -153,7 +153,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                     " train.eval_min_entropy)), whose sampling noise is apart from mpdiff eval's."
                     " Any further --section.key=value overrides a config field: train.* the loop (e.g."
                     " --train.val_every=200; --train.precision=bf16 runs the networks' products in bf16 autocast,"
-                    " 1.8x faster for the paper MPD on an AVX512-BF16 CPU), data.* the dataset description,"
+                    " 1.8-2.2x faster for the paper MPD on an AVX512-BF16 CPU), data.* the dataset description,"
                     " everything else the policy"
                     " (e.g. --t_pred=24, --optim.lr=3e-4, --net.d_model=128, --diffusion.num_steps=5).",
         epilog="examples:\n  mpdiff train --data data/btm --task btm --policy mpd --out runs/btm-mpd\n"
