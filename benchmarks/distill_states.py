@@ -3,6 +3,7 @@ distillation.md, twenty-fifth session)?
 
     python benchmarks/distill_states.py gap STUDENT_RUN TEACHER_RUN [--episodes 20] [--per-episode]
     python benchmarks/distill_states.py dagger TEACHER_RUN OUT [--steps 4000] [--every 500] [--episodes 24]
+    python benchmarks/distill_states.py row3 STUDENT_RUN TEACHER_RUN [--draws 16]
 
 gap: the paired distance of student and teacher (mean squared, normalised action units, over each chunk; the same
 unit noise for both, 4 draws per window) on demonstration windows and on the windows the student's own rollouts
@@ -15,6 +16,13 @@ dagger: direct distillation (`mpdiff distill`'s default) with the student's own 
 neither checkpoint selection (500000 + i) nor the held-out evaluation (5000 + i) use) and the windows its plans read
 join a buffer; from then on each batch is half demonstration windows, half buffer states, labelled as always by the
 teacher's sampler from the same noise. OUT is an ordinary `mpd_cm` run (`mpdiff eval OUT ...`); not resumable.
+
+row3: where the students' extra failures are (the third row, benchmarks/oa_failures.py), open loop: from every 2nd
+state of every demonstration before row 3 (0.12 < y < 0.25 m), `--draws` chunks of student (`last`) and teacher
+(`best`) for the same noise; the share of each that would hit a row-3 obstacle (chunk_hits' test), their paired RMS
+distance against the teacher's own spread over two noise seeds, and for the chunks only the student's hit: how far
+they are from the teacher's, whether the teacher's ends on the same side of that obstacle, whether the student's
+ends nearer its x, and whether the teacher's draws at that state go both ways round it (a decision state).
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ from tqdm import tqdm
 
 from mpdiff.agent import Agent, load
 from mpdiff.data.demos import load_demos
+from mpdiff.envs.oa import EEF_RADIUS, OBSTACLES
 from mpdiff.eval.rollout import RolloutConfig, rollout
 
 OA = Path(__file__).resolve().parents[2] / "shared" / "data" / "obstacle_avoidance"
@@ -134,6 +143,43 @@ def dagger(args: argparse.Namespace) -> None:
     print(f"-> {args.out}")
 
 
+def row3(args: argparse.Namespace) -> None:
+    student, teacher = load(args.student, "last"), load(args.teacher, "best")
+    rows, histories = teacher.t_obs + 1, []
+    for demo in load_demos(OA, ["action", "agent_pos"]):
+        a, p = (demo.arrays[k].astype(np.float64) for k in ("action", "agent_pos"))
+        histories += [{"agent_pos": p[now - rows + 1:now + 1], "action": a[now - rows + 1:now + 1]}
+                      for now in range(rows, len(a) - 12, 2) if 0.12 < p[now, 1] < 0.25]
+    obstacles = np.array([v for k, v in OBSTACLES.items() if k.startswith("l3")])  # (3, 3): x, y, r in m
+    n, draws = len(histories), args.draws
+
+    def chunks(agent: Agent, seed: int) -> np.ndarray:  # (draws n, T, 2), draw-major; the same noise per seed
+        return agent.act_batch(histories * draws, generator=torch.Generator().manual_seed(seed))
+
+    def hits(c: np.ndarray) -> np.ndarray:  # (K, 3) whether chunk k comes within r + EEF_RADIUS of obstacle j
+        return (np.linalg.norm(c[:, :, None] - obstacles[:, :2], axis=-1) - obstacles[:, 2] - EEF_RADIUS).min(1) < 0
+
+    def rms(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # (K,) mm over the chunk
+        return 1000 * ((a - b) ** 2).sum(-1).mean(-1) ** 0.5
+
+    s, t, t_other = chunks(student, 1), chunks(teacher, 1), chunks(teacher, 2)
+    hs, ht = hits(s), hits(t)
+    paired, spread = rms(s, t), rms(t, t_other)
+    print(f"{n} states x {draws} draws: row-3 hits teacher {ht.any(1).mean():.2%}, student {hs.any(1).mean():.2%}, "
+          f"both {(ht.any(1) & hs.any(1)).mean():.2%}")
+    print(f"student-teacher RMS distance, same noise: median {np.median(paired):.1f} mm, p90 "
+          f"{np.quantile(paired, 0.9):.1f}; teacher's own over two noise seeds: median {np.median(spread):.1f} mm")
+    k = np.flatnonzero(hs.any(1) & ~ht.any(1))
+    if len(k):
+        x = obstacles[hs[k].argmax(1), 0]  # the x of the obstacle the student's chunk hits
+        same = np.sign(t[k, -1, 0] - x) == np.sign(s[k, -1, 0] - x)
+        nearer = np.abs(s[k, -1, 0] - x) < np.abs(t[k, -1, 0] - x)
+        ways = np.sign(t.reshape(draws, n, *t.shape[1:])[:, k % n, -1, 0] - x)  # (draws, len(k))
+        print(f"only the student's hit: {len(k)}, {np.median(paired[k]):.1f} mm from the teacher's (median); the "
+              f"teacher's ends on the same side {same.mean():.2f}, the student's nearer the obstacle's x "
+              f"{nearer.mean():.2f}; the teacher's draws go both ways round it {(np.abs(ways.mean(0)) < 1).mean():.2f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="mode", required=True)
@@ -148,9 +194,13 @@ def main() -> None:
     d.add_argument("--steps", type=int, default=4000, help="training steps (default 4000)")
     d.add_argument("--every", type=int, default=500, help="steps between rollouts of the student (default 500)")
     d.add_argument("--episodes", type=int, default=24, help="episodes per rollout round (default 24)")
+    r = sub.add_parser("row3", help="paired student and teacher chunks before OA's third row, where students fail")
+    r.add_argument("student")
+    r.add_argument("teacher")
+    r.add_argument("--draws", type=int, default=16, help="chunks per state and policy (default 16)")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    gap(args) if args.mode == "gap" else dagger(args)
+    {"gap": gap, "dagger": dagger, "row3": row3}[args.mode](args)
 
 
 if __name__ == "__main__":
