@@ -292,6 +292,11 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
                          " Not with --controller")
     ev.add_argument("--coherence-decay", type=float, default=0.5, metavar="B",
                     help="with --coherence: overlap step k weighs B^k in the distance (BID: 0.5)")
+    ev.add_argument("--densest", type=_positive_int, default=1, metavar="N",
+                    help="draw N chunks per plan in one batched call and execute the densest: the one nearest to"
+                         " its N/4-th nearest neighbour among them (mode seeking: a draw between two ways is not"
+                         " executed; it trades mode entropy for success, docs/experiments/distillation.md); 1:"
+                         " plain. Not with --controller or --coherence")
     ev.add_argument("--latency-calls", type=_positive_int, default=200, metavar="N",
                     help="batch-1 agent.act calls timed for the latency figure")
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -675,7 +680,8 @@ def _cmd_eval(args: argparse.Namespace, extra: list[str]) -> int:
                         workers=args.workers, t_act=args.t_act, control_hz=args.control_hz, videos=args.video,
                         timeout_s=args.timeout, controller=args.controller,
                         latency_s=None if args.latency is None else args.latency / 1000, ensemble_m=args.ensemble_m,
-                        coherence=args.coherence, coherence_decay=args.coherence_decay)
+                        coherence=args.coherence, coherence_decay=args.coherence_decay,
+                        densest=args.densest)
     result = evaluate(args.run, cfg, args.out, checkpoint=args.checkpoint, device=resolve_device(args.device),
                       progress=not args.no_progress, force=args.force, latency_calls=args.latency_calls,
                       sampler_steps=args.sampler_steps)

@@ -25,7 +25,7 @@ from mpdiff.errors import InputError
 from mpdiff.eval.evaluate import evaluate, evaluate_demos
 from mpdiff.eval.measure import episode_metrics, linear_stream, relative_to, stream_metrics, summarise
 from mpdiff.eval.report import write_report
-from mpdiff.eval.rollout import RESET_SEED, RolloutConfig, most_coherent, rollout
+from mpdiff.eval.rollout import RESET_SEED, RolloutConfig, densest, most_coherent, rollout
 from mpdiff.policies.base import PolicyConfig
 from mpdiff.tasks import task_view
 
@@ -144,6 +144,45 @@ def test_a_rollout_with_coherence_executes_the_chunk_nearest_to_its_previous_pla
             RolloutConfig(task="btm", **bad)
     with pytest.raises(InputError, match="leaves no overlap"):
         rollout(agent, RolloutConfig(task="btm", episodes=1, workers=1, coherence=2, t_act=5), progress=False)
+
+
+def _densest_brute(cands: np.ndarray) -> int:
+    """densest written out: for each candidate the distances to the others, sorted, the m-th smallest."""
+    m, scores = max(1, len(cands) // 4), []
+    for i, c in enumerate(cands):
+        others = sorted(float(np.sqrt(((c - o) ** 2).sum())) for j, o in enumerate(cands) if j != i)
+        scores.append(others[m - 1])
+    return int(np.argmin(scores))
+
+
+def test_densest_executes_a_draw_of_a_way_not_one_between_two() -> None:
+    rng = np.random.default_rng(0)
+    left, right = np.full((5, 2), -1.0), np.full((5, 2), 1.0)
+    ways = [left + 0.05 * rng.normal(size=(5, 2)) for _ in range(3)] + [right + 0.05 * rng.normal(size=(5, 2))
+                                                                        for _ in range(3)]
+    between, outlier = np.zeros((5, 2)), np.full((5, 2), 4.0)
+    for order in (rng.permutation(8) for _ in range(5)):
+        cands = np.stack(ways + [between, outlier])[order]
+        chosen = densest(cands)
+        assert order[chosen] < 6 and chosen == _densest_brute(cands)  # one of a way's draws, never the 6 or 7
+    assert densest(np.stack([between])) == 0 and densest(np.stack([between, outlier])) in (0, 1)
+    for _ in range(20):
+        cands = rng.normal(size=(int(rng.integers(2, 17)), 6, 2))
+        assert densest(cands) == _densest_brute(cands)
+
+
+def test_a_rollout_with_densest_executes_the_densest_of_its_draws() -> None:
+    spec = DatasetSpec(dt=0.1, obs_keys=("left_pd_state", "right_pd_state"), action_key="action")
+    agent = CandidatesAgent(spec)
+    ep = rollout(agent, RolloutConfig(task="btm", episodes=1, workers=1, densest=8), progress=False,
+                 make_env=short_env)[0]
+    executed = ep.arrays()["action"][::3]  # one row per plan: each executes 3 constant actions
+    assert len(agent.drawn) == len(executed) == 10 and all(d.shape == (8, 4) for d in agent.drawn)
+    for drawn, chosen in zip(agent.drawn, executed, strict=True):
+        np.testing.assert_array_equal(chosen, drawn[_densest_brute(drawn[:, None])])
+    for bad in ({"densest": 0}, {"densest": 2, "controller": True}, {"densest": 2, "coherence": 2}):
+        with pytest.raises(InputError, match="--densest"):
+            RolloutConfig(task="btm", **bad)
 
 
 def _shrunk(src: Path, dst: Path, positions: tuple[str, ...], velocities: tuple[str, ...] = ()) -> Path:

@@ -154,7 +154,7 @@ def episode_records(episodes: list[Episode], view: TaskView, t_act: int, per_ste
 def policy_latency(agent: Agent, episode: Episode, view: TaskView, per_step: int | None, calls: int,
                    batch: int = 1) -> dict | None:
     """Latency (ms) of one plan of the agent on the first t_obs + 1 rows of an episode (batch: the chunks drawn
-    per plan, RolloutConfig.coherence), also of the dense call with per_step; None when the episode is too
+    per plan, RolloutConfig.candidates), also of the dense call with per_step; None when the episode is too
     short."""
     history = {k: np.stack(v) for k, v in episode.rows.items() if k in agent.spec.stored_keys}
     history = {k: v[: agent.t_obs + 1] for k, v in history.items()} if history else None
@@ -219,7 +219,7 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
     summary_ok = summarise([r["metrics"] for r in records if "metrics" in r and r["success"]])
     relative_ok = relative_to(summary_ok, demos["metrics"]) if "metrics" in demos and summary_ok else None
 
-    latency = policy_latency(agent, episodes[0], view, per_step, latency_calls, cfg.coherence)
+    latency = policy_latency(agent, episodes[0], view, per_step, latency_calls, cfg.candidates)
     task = mode_summary(records)
     commit, dirty = git_commit()
     result = {
@@ -230,7 +230,7 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
         "reset_seed": cfg.reset_seed, "episodes": len(records), "workers": cfg.workers, "t_act": t_act,
         "control_hz": cfg.control_hz, "controller": cfg.controller,
         "controller_latency_s": cfg.latency_s, "ensemble_m": cfg.ensemble_m,
-        "coherence": cfg.coherence, "coherence_decay": cfg.coherence_decay,
+        "coherence": cfg.coherence, "coherence_decay": cfg.coherence_decay, "densest": cfg.densest,
         "late_plans": sum(r["late_plans"] for r in records),
         "git_commit": commit, "git_dirty": dirty, "machine": machine_info(agent.device),
         "success_rate": rate, "success_interval": [low, high], "successes": successes,

@@ -14,6 +14,8 @@ linearly) and each control step follows those setpoints (`env.set_path`), as a r
 With `coherence` N > 1, every plan draws N chunks in the same batched call and executes the one that agrees best
 with what the previous plan meant for the same steps (`most_coherent`: the backward coherence of Bidirectional
 Decoding, Liu et al. 2025), so that an episode keeps the way it chose while every episode still draws its own.
+With `densest` N > 1 instead, it executes the one nearest to its N/4-th nearest neighbour among the N (`densest`:
+mode seeking, which keeps a draw that falls between two ways out; it trades mode entropy for success).
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ class RolloutConfig:
     ensemble_m: float | None = None  # with the controller: the baselines' chunks averaged (ACT's temporal ensembling)
     coherence: int = 1  # chunks drawn per plan, the most coherent with the previous plan executed (1: plain)
     coherence_decay: float = 0.5  # the weight of overlap step k in `most_coherent` is decay^k (BID's beta)
+    densest: int = 1  # chunks drawn per plan, the densest of them (`densest`) executed (1: plain)
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -71,6 +74,14 @@ class RolloutConfig:
             raise InputError(f"--coherence: must be >= 1 and cannot go with --controller, got {self.coherence}")
         if not 0 < self.coherence_decay <= 1:
             raise InputError(f"--coherence-decay: must be in (0, 1], got {self.coherence_decay:g}")
+        if self.densest < 1 or (self.densest > 1 and (self.controller or self.coherence > 1)):
+            raise InputError(f"--densest: must be >= 1 and cannot go with --controller or --coherence, "
+                             f"got {self.densest}")
+
+    @property
+    def candidates(self) -> int:
+        """Chunks drawn per plan in one batched call."""
+        return max(self.coherence, self.densest)
 
 
 @dataclass
@@ -127,6 +138,22 @@ def most_coherent(candidates: np.ndarray, previous: np.ndarray, shift: int, deca
     weights = decay ** np.arange(overlap)
     dist = np.linalg.norm(candidates[:, :overlap] - previous[None, shift:], axis=-1) @ (weights / weights.sum())
     return int(np.argmin(dist))
+
+
+def densest(candidates: np.ndarray) -> int:
+    """The index of the candidate chunk whose m-th nearest other candidate is nearest, m = max(1, N // 4).
+
+    Args:
+        candidates: (N, T, D) chunks for the same state, in normalised units; distances over whole chunks.
+    Returns:
+        argmin_n of the m-th smallest |candidates[n] - candidates[j]|, j != n.
+    """
+    if len(candidates) == 1:
+        return 0
+    flat = candidates.reshape(len(candidates), -1)
+    dist = np.linalg.norm(flat[:, None] - flat[None], axis=-1)  # (N, N), 0 on the diagonal
+    m = max(1, len(candidates) // 4)
+    return int(np.argmin(np.sort(dist, axis=1)[:, m]))  # column 0 is each candidate itself
 
 
 def _history(slot: _Slot) -> dict[str, np.ndarray]:
@@ -292,9 +319,10 @@ class _Loop:
         return np.stack(chunks), (np.stack(paths) if self.per_step is not None else None)
 
     def _planned(self, active: list[_Slot]) -> tuple[np.ndarray, np.ndarray | None]:
-        """One batched prediction of cfg.coherence chunks per active slot, the most coherent kept: (B, T, D) chunks
+        """One batched prediction of cfg.candidates chunks per active slot, the most coherent or the densest kept:
+        (B, T, D) chunks
         at the control steps and, with control_hz, (B, T * per_step, D) setpoints."""
-        n, per_step = self.cfg.coherence, self.per_step
+        n, per_step = self.cfg.candidates, self.per_step
         histories = [h for h in (_history(s) for s in active) for _ in range(n)]
         dt_out = None if per_step is None else self.view.dt / per_step
         out = self.agent.act_batch(histories, dt_out=dt_out, generator=self.generator)
@@ -303,7 +331,9 @@ class _Loop:
         key, keep = self.agent.spec.action_key, [0] * len(active)
         for i, slot in enumerate(active if n > 1 else []):
             normalised = self.agent.normalizer.normalize(key, steps[i].reshape(*steps.shape[1:3], -1))
-            if slot.plan is not None:
+            if self.cfg.densest > 1:
+                keep[i] = densest(normalised)
+            elif slot.plan is not None:
                 keep[i] = most_coherent(normalised, slot.plan, self.t_act, self.cfg.coherence_decay)
             slot.plan = normalised[keep[i]]
         rows = np.arange(len(active))
