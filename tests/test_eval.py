@@ -125,19 +125,24 @@ class CandidatesAgent:
         return np.repeat(values, 5, axis=1)
 
 
-def test_a_rollout_with_coherence_executes_the_chunk_nearest_to_its_previous_plan() -> None:
+def _candidates_rollout(**selection: int) -> tuple[CandidatesAgent, np.ndarray]:
+    """One short BTM episode of a CandidatesAgent with `selection` (coherence=N or densest=N): the agent and the
+    executed action of each plan (each executes 3 constant actions)."""
     spec = DatasetSpec(dt=0.1, obs_keys=("left_pd_state", "right_pd_state"), action_key="action")
     agent = CandidatesAgent(spec)
-    ep = rollout(agent, RolloutConfig(task="btm", episodes=1, workers=1, coherence=4), progress=False,
+    ep = rollout(agent, RolloutConfig(task="btm", episodes=1, workers=1, **selection), progress=False,
                  make_env=short_env)[0]
-    executed = ep.arrays()["action"][::3]  # one row per plan: each executes 3 constant actions
+    return agent, ep.arrays()["action"][::3]
+
+
+def test_a_rollout_with_coherence_executes_the_chunk_nearest_to_its_previous_plan() -> None:
+    agent, executed = _candidates_rollout(coherence=4)
     assert len(agent.drawn) == len(executed) == 10 and all(d.shape == (4, 4) for d in agent.drawn)
     np.testing.assert_array_equal(executed[0], agent.drawn[0][0])  # the first plan of an episode: its first draw
     for prev, drawn, chosen in zip(executed[:-1], agent.drawn[1:], executed[1:], strict=True):
         nearest = drawn[np.argmin(np.linalg.norm(drawn - prev, axis=1))]
         np.testing.assert_array_equal(chosen, nearest)
-    plain = CandidatesAgent(spec)
-    rollout(plain, RolloutConfig(task="btm", episodes=1, workers=1), progress=False, make_env=short_env)
+    plain, _ = _candidates_rollout()
     assert all(d.shape == (1, 4) for d in plain.drawn)
     for bad in ({"coherence": 0}, {"coherence": 2, "controller": True}, {"coherence": 2, "coherence_decay": 0.0}):
         with pytest.raises(InputError, match="--coherence"):
@@ -172,11 +177,7 @@ def test_densest_executes_a_draw_of_a_way_not_one_between_two() -> None:
 
 
 def test_a_rollout_with_densest_executes_the_densest_of_its_draws() -> None:
-    spec = DatasetSpec(dt=0.1, obs_keys=("left_pd_state", "right_pd_state"), action_key="action")
-    agent = CandidatesAgent(spec)
-    ep = rollout(agent, RolloutConfig(task="btm", episodes=1, workers=1, densest=8), progress=False,
-                 make_env=short_env)[0]
-    executed = ep.arrays()["action"][::3]  # one row per plan: each executes 3 constant actions
+    agent, executed = _candidates_rollout(densest=8)
     assert len(agent.drawn) == len(executed) == 10 and all(d.shape == (8, 4) for d in agent.drawn)
     for drawn, chosen in zip(agent.drawn, executed, strict=True):
         np.testing.assert_array_equal(chosen, drawn[_densest_brute(drawn[:, None])])
