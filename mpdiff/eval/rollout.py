@@ -320,8 +320,7 @@ class _Loop:
 
     def _planned(self, active: list[_Slot]) -> tuple[np.ndarray, np.ndarray | None]:
         """One batched prediction of cfg.candidates chunks per active slot, the most coherent or the densest kept:
-        (B, T, D) chunks
-        at the control steps and, with control_hz, (B, T * per_step, D) setpoints."""
+        (B, T, D) chunks at the control steps and, with control_hz, (B, T * per_step, D) setpoints."""
         n, per_step = self.cfg.candidates, self.per_step
         histories = [h for h in (_history(s) for s in active) for _ in range(n)]
         dt_out = None if per_step is None else self.view.dt / per_step
