@@ -247,3 +247,42 @@ def test_direct_distillation_regresses_one_call_onto_the_teachers_whole_sampler_
     with pytest.raises(ValueError, match="1 step"):
         mpdiff.make_policy("mpd_cm", obs_dim=2, action_dim=2, preset="tiny",
                            overrides={"consistency.method": "direct", "consistency.sample_steps": 2})
+
+
+def test_the_velocity_term_adds_the_distance_of_the_chunks_velocities(teacher: Path) -> None:
+    """consistency.velocity_weight = lambda: the direct loss grows by lambda times the mean squared difference of
+    the two chunks' velocities times dt, here by central differences of their positions (an independent
+    computation of the velocity)."""
+    from mpdiff.config import from_dict
+    from mpdiff.data.toy import bimodal_batch
+    from mpdiff.distill import distill_config
+    from mpdiff.policies.registry import POLICIES, build_policy
+
+    def student(weight: float) -> torch.nn.Module:
+        cfg = distill_config(teacher, overrides={"consistency.velocity_weight": weight})
+        policy = build_policy("mpd_cm", from_dict(POLICIES["mpd_cm"][0], cfg.policy))
+        initialise_from_teacher(policy)
+        return policy
+
+    plain, weighted = student(0.0), student(2.0)
+    c = plain.config
+    batch = bimodal_batch(8, c.t_obs, c.t_pred, c.dt, torch.Generator().manual_seed(0))
+    obs, pos, vel = batch["obs"], batch["init_pos"], batch["init_vel"]
+    with torch.no_grad():
+        base = plain.compute_loss(batch, generator=torch.Generator().manual_seed(1)).item()
+        total = weighted.compute_loss(batch, generator=torch.Generator().manual_seed(1)).item()
+        out = plain.predict_params(obs, pos, vel, generator=torch.Generator().manual_seed(1))
+        aim = plain.teacher().predict_params(obs, pos, vel, generator=torch.Generator().manual_seed(1))
+        times, h = plain.prodmp.default_times().float(), 1e-3
+
+        def velocity(params: torch.Tensor) -> torch.Tensor:
+            up = plain.prodmp.decode(params, pos, vel, times=times + h)
+            down = plain.prodmp.decode(params, pos, vel, times=times - h)
+            return (up - down) / (2 * h)
+
+        extra = ((velocity(out) - velocity(aim)) * c.dt).pow(2).mean().item()
+    assert extra > 1e-6
+    assert total - base == pytest.approx(2.0 * extra, rel=2e-3)
+    with pytest.raises(ValueError, match="velocity_weight"):
+        mpdiff.make_policy("mpd_cm", obs_dim=2, action_dim=2, preset="tiny",
+                           overrides={"consistency.velocity_weight": -1.0})

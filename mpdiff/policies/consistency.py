@@ -61,6 +61,8 @@ class ConsistencyConfig:
     sample_steps: int = 1  # network calls per chunk; > 1: multistep consistency sampling on the same levels
     boundary_sigma: float = 0.05  # width w of the boundary skip s(sigma) (0: diffusion.sigma_data, Song et al.'s;
     # 0.05 lets the student start as the teacher's denoiser above 2 sigma_min: 98 against 91-93/100 on BTM)
+    velocity_weight: float = 0.0  # lambda of the velocity term of the distance (see `distance`): errors that
+    # wiggle cost more than in positions alone
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -73,6 +75,8 @@ class ConsistencyConfig:
             raise ValueError(f"consistency.solver must be one of {SOLVERS}, got {self.solver!r}")
         if self.boundary_sigma < 0:
             raise ValueError(f"consistency.boundary_sigma must be >= 0, got {self.boundary_sigma}")
+        if self.velocity_weight < 0:
+            raise ValueError(f"consistency.velocity_weight must be >= 0, got {self.velocity_weight}")
         # more than num_levels - 1 steps would round two of them to the same level (and never reach the lowest)
         if not 1 <= self.sample_steps <= self.num_levels - 1:
             raise ValueError(f"consistency.sample_steps must be in [1, num_levels - 1 = {self.num_levels - 1}], "
@@ -118,6 +122,19 @@ class MPDConsistencyPolicy(MPDPolicy):
         s = append_dims(self.boundary_skip(sigma), 2)
         params = s * self.prodmp.fit(x, init_pos, init_vel) + (1 - s) * params
         return self.prodmp.decode(params, init_pos, init_vel), params
+
+    def distance(self, out: Tensor, out_params: Tensor, aim: Tensor, aim_params: Tensor, init_pos: Tensor,
+                 init_vel: Tensor) -> Tensor:
+        """The loss: the mean squared distance of two chunks (B, t_pred, D) in trajectory space, plus
+        `velocity_weight` times that of their velocities times dt (both in normalised action units per control
+        step; decoded from their ProDMP parameters (B, P))."""
+        loss = (out - aim).pow(2).mean()
+        weight = self.config.consistency.velocity_weight
+        if weight:
+            _, vel = self.prodmp.decode(out_params, init_pos, init_vel, return_velocity=True)
+            _, aim_vel = self.prodmp.decode(aim_params, init_pos, init_vel, return_velocity=True)
+            loss = loss + weight * ((vel - aim_vel) * self.prodmp.dt).pow(2).mean()
+        return loss
 
     def teacher(self) -> MPDPolicy:
         """The teacher's EMA policy, loaded from its run once (not part of this module's state)."""
@@ -174,20 +191,21 @@ class MPDConsistencyPolicy(MPDPolicy):
                 x = target + append_dims(sigma, target.dim()) * noise
             else:
                 x = self._ode_step(x_up, sigma_up, sigma, state, pos, vel)
-            aim, _ = self.consistency(x, sigma, state, pos, vel, net=self.target)
-        out, _ = self.consistency(x_up, sigma_up, state, pos, vel)
-        return (out - aim).pow(2).mean()
+            aim, aim_params = self.consistency(x, sigma, state, pos, vel, net=self.target)
+        out, out_params = self.consistency(x_up, sigma_up, state, pos, vel)
+        return self.distance(out, out_params, aim, aim_params, pos, vel)
 
     def _direct_loss(self, target: Tensor, state: Tensor, init_pos: Tensor, init_vel: Tensor,
                      generator: torch.Generator | None) -> Tensor:
-        """Mean squared distance (in trajectory space) of f(sigma_max eps, sigma_max) from the teacher's sampled
-        chunk for the same unit noise eps (B, t_pred, D); target only gives the shape."""
+        """The distance (`distance`, in trajectory space) of f(sigma_max eps, sigma_max) from the teacher's
+        sampled chunk for the same unit noise eps (B, t_pred, D); target only gives the shape."""
         noise = torch.randn(target.shape, generator=generator, device=target.device, dtype=target.dtype)
         with torch.no_grad():
-            aim, _ = self.teacher()._sample_params(state, init_pos, init_vel, None, noise)
+            aim, aim_params = self.teacher()._sample_params(state, init_pos, init_vel, None, noise)
         sigma_max = self.sample_levels[0].to(target.dtype)
-        out, _ = self.consistency(noise * sigma_max, sigma_max.expand(target.shape[0]), state, init_pos, init_vel)
-        return (out - aim).pow(2).mean()
+        out, out_params = self.consistency(noise * sigma_max, sigma_max.expand(target.shape[0]), state, init_pos,
+                                           init_vel)
+        return self.distance(out, out_params, aim, aim_params, init_pos, init_vel)
 
     def _sample_params(self, state: Tensor, init_pos: Tensor, init_vel: Tensor, generator: torch.Generator | None,
                        noise: Tensor | None = None) -> tuple[Tensor, Tensor]:
