@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torch import nn
 
 from mpdiff.config import dotted_to_nested, from_dict, merge, to_dict
 from mpdiff.errors import InputError
@@ -55,9 +56,31 @@ def distill_config(teacher_run: str | Path, *, checkpoint: str = "last", steps: 
 
 def initialise_from_teacher(student: Policy) -> None:
     """`initialise` for `mpdiff.train.train`: the student's network, target network and observation encoder <- the
-    teacher's EMA weights."""
+    teacher's EMA weights. A transformer student with more decoder layers than its teacher (`--net.n_layers`)
+    gets the teacher's layers first and starts its extra ones as the identity, so it starts as the teacher's
+    denoiser too."""
     teacher = student.teacher()
     with torch.no_grad():
-        student.net.load_state_dict(teacher.net.state_dict())
-        student.target.load_state_dict(teacher.net.state_dict())
+        for net in (student.net, student.target):
+            _load_grown(net, teacher.net.state_dict(), student.config.consistency.teacher)
         student.encoder.load_state_dict(teacher.encoder.state_dict())
+
+
+def _load_grown(net: nn.Module, state: dict[str, torch.Tensor], teacher: str) -> None:
+    """net <- state; decoder blocks that state lacks get zero output projections on their three residual branches
+    (self-attention, cross-attention, MLP), which makes each of them the identity."""
+    try:
+        missing, unexpected = net.load_state_dict(state, strict=False)
+    except RuntimeError as error:  # a size mismatch
+        raise InputError(f"{teacher}: the student's network does not fit the teacher's weights: only "
+                         f"net.n_layers may differ ({str(error).splitlines()[-1].strip()})") from None
+    grown = {int(key.split(".")[1]) for key in missing if key.startswith("blocks.")}
+    others = [key for key in missing if not key.startswith("blocks.")]
+    if unexpected or others:
+        raise InputError(f"{teacher}: the student's network does not fit the teacher's weights: only net.n_layers "
+                         f"may grow (missing {others[:3]}, unexpected {unexpected[:3]})")
+    for i in sorted(grown):
+        block = net.blocks[i]
+        for layer in (block.self_attn.proj, block.cross_attn.proj, block.mlp[3]):
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)

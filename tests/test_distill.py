@@ -286,3 +286,40 @@ def test_the_velocity_term_adds_the_distance_of_the_chunks_velocities(teacher: P
     with pytest.raises(ValueError, match="velocity_weight"):
         mpdiff.make_policy("mpd_cm", obs_dim=2, action_dim=2, preset="tiny",
                            overrides={"consistency.velocity_weight": -1.0})
+
+
+def test_a_deeper_student_starts_as_its_teacher_and_trains_its_extra_layers(teacher: Path) -> None:
+    """--net.n_layers above the teacher's: the teacher's layers come first, the extra ones start as the identity,
+    so the student's first call equals a same-size student's; a training step moves the extra layers; a student
+    of another width is refused with a clear error."""
+    from mpdiff.config import from_dict
+    from mpdiff.data.toy import bimodal_batch
+    from mpdiff.distill import distill_config
+    from mpdiff.errors import InputError
+    from mpdiff.policies.registry import POLICIES, build_policy
+
+    def student(**overrides: object) -> torch.nn.Module:
+        cfg = distill_config(teacher, overrides=overrides)
+        return build_policy("mpd_cm", from_dict(POLICIES["mpd_cm"][0], cfg.policy))
+
+    same = student()
+    layers = same.config.net.n_layers
+    deep = student(**{"net.n_layers": layers + 2})
+    initialise_from_teacher(same)
+    initialise_from_teacher(deep)
+    assert len(deep.net.blocks) == layers + 2 and len(deep.target.blocks) == layers + 2
+    obs, pos, vel = torch.randn(3, same.config.t_obs, 2), torch.randn(3, 2), torch.zeros(3, 2)
+    for policy in (same, deep):
+        policy.eval()
+    a = same.predict_params(obs, pos, vel, generator=torch.Generator().manual_seed(0))
+    b = deep.predict_params(obs, pos, vel, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)
+    extra = deep.net.blocks[layers].mlp[3].weight
+    assert torch.count_nonzero(extra) == 0
+    deep.train()
+    c = deep.config
+    batch = bimodal_batch(8, c.t_obs, c.t_pred, c.dt, torch.Generator().manual_seed(0))
+    _adam_losses(deep, batch, 2)
+    assert torch.count_nonzero(extra) > 0
+    with pytest.raises(InputError, match="only net.n_layers"):
+        initialise_from_teacher(student(**{"net.d_model": 2 * same.config.net.d_model}))
