@@ -426,7 +426,8 @@ def _add_distill(sub: argparse._SubParsersAction) -> None:
                     " weights, and works with mpdiff eval, report, train --resume and mpdiff.load. Further"
                     " --section.key=value overrides: train.* the loop, consistency.* the distillation (method"
                     " direct|distillation; for distillation num_levels, target_decay, solver euler|heun,"
-                    " sample_steps), any other policy field (e.g. --optim.lr=5e-5).",
+                    " sample_steps), any other policy field (e.g. --optim.lr=5e-5; --net.n_layers above the"
+                    " teacher's: a deeper student whose extra layers start as the identity).",
         epilog="examples:\n  mpdiff distill runs/btm-mpd --out runs/btm-mpd-1step\n"
                "  mpdiff eval runs/btm-mpd-1step --task btm --episodes 100\n"
                "  mpdiff distill runs/btm-mpd --out runs/btm-mpd-1step   # again: resumes it")

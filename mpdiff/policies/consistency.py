@@ -61,8 +61,8 @@ class ConsistencyConfig:
     sample_steps: int = 1  # network calls per chunk; > 1: multistep consistency sampling on the same levels
     boundary_sigma: float = 0.05  # width w of the boundary skip s(sigma) (0: diffusion.sigma_data, Song et al.'s;
     # 0.05 lets the student start as the teacher's denoiser above 2 sigma_min: 98 against 91-93/100 on BTM)
-    velocity_weight: float = 0.0  # lambda of the velocity term of the distance (see `distance`): errors that
-    # wiggle cost more than in positions alone
+    velocity_weight: float = 0.0  # lambda of the velocity term of the distance (see `distance`); 1 on OA gave
+    # 81/100 and rougher motion against 78-87 without it (distillation.md)
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
