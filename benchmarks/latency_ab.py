@@ -4,11 +4,14 @@ alternating, so that a VM whose speed drifts within minutes judges both alike.
     python benchmarks/latency_ab.py CHANGE POLICY PRESET [--blocks 20] [--calls 10] [--threads 2]
 
 CHANGE: packed (nets/packed.py's oneDNN convolutions, on/off), functional (DecoderBlock._infer against the
-module path), absorbed (the one-step MPD's batched absorbed condition against the plain one). Prints the largest
-output difference between the variants for the same noise and each variant's median and minimum in ms.
+module path), absorbed (the one-step MPD's batched absorbed condition against the plain one), calls (a direct
+one-step MPD student sampling in one call against two: POLICY mpd_cm), pick (a direct one-step MPD sampling one
+draw against the steadiest of 4 and of 8: consistency.pick). Prints the largest output difference
+between the variants for the same noise and each variant's median and minimum in ms.
 """
 
 import argparse
+import dataclasses
 import statistics
 import time
 
@@ -26,7 +29,7 @@ def _module_block(self, x, residual, kv, mask, last_only):  # noqa: ANN001, ANN2
     return x + self.drop(self.mlp(self.ln_mlp(x)))
 
 
-def variants(change: str) -> dict:
+def variants(change: str, policy: torch.nn.Module) -> dict:
     """name -> a function that switches to that variant."""
     if change == "packed":
         return {"plain": lambda: setattr(packed, "ENABLED", False), "packed": lambda: setattr(packed, "ENABLED", True)}
@@ -38,12 +41,21 @@ def variants(change: str) -> dict:
         batched = consistency.conditions_by_level
         return {"absorbed": lambda: setattr(consistency, "conditions_by_level", batched),
                 "plain": lambda: setattr(consistency, "conditions_by_level", lambda *a, **k: {})}
+    if change == "calls":
+        levels = policy.sample_levels.clone()
+        return {"1 call": lambda: setattr(policy, "sample_levels", levels[:1]),
+                "2 calls": lambda: setattr(policy, "sample_levels", levels[:2])}
+    if change == "pick":
+        def use(n: int) -> None:
+            policy.config = dataclasses.replace(policy.config,
+                                                consistency=dataclasses.replace(policy.config.consistency, pick=n))
+        return {f"pick {n}": (lambda n=n: use(n)) for n in (1, 4, 8)}
     raise SystemExit(f"unknown change {change!r}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("change", choices=("packed", "functional", "absorbed"))
+    parser.add_argument("change", choices=("packed", "functional", "absorbed", "calls", "pick"))
     parser.add_argument("policy")
     parser.add_argument("preset")
     parser.add_argument("--blocks", type=int, default=20)
@@ -52,14 +64,16 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    policy = make_policy(args.policy, 16, 4, args.preset).eval()
+    overrides = ({"consistency.method": "direct", "consistency.sample_steps": 2} if args.change == "calls" else
+                 {"consistency.method": "direct"} if args.change == "pick" else None)
+    policy = make_policy(args.policy, 16, 4, args.preset, overrides).eval()
     obs, pos, vel = torch.randn(1, policy.config.t_obs, 16), torch.randn(1, 4), torch.randn(1, 4)
-    switch = variants(args.change)
+    switch = variants(args.change, policy)
     outs = {}
     for name, use in switch.items():
         use()
         outs[name] = policy.predict(obs, pos, vel, generator=torch.Generator().manual_seed(1))
-    a, b = outs.values()
+    a, b = list(outs.values())[:2]
     print(f"largest output difference: {(a - b).abs().max().item():.2e}")
     times: dict[str, list[float]] = {name: [] for name in switch}
     g = torch.Generator().manual_seed(0)
@@ -72,8 +86,9 @@ def main() -> None:
                 policy.predict(obs, pos, vel, generator=g)
                 times[name].append((time.perf_counter() - start) * 1e3)
     for name, t in times.items():
-        print(f"{args.policy} {args.preset} {name}: median {statistics.median(t):.2f} ms, min {min(t):.2f} ms "
-              f"({len(t)} calls, {torch.get_num_threads()} threads)")
+        p95 = statistics.quantiles(t, n=20)[-1]
+        print(f"{args.policy} {args.preset} {name}: median {statistics.median(t):.2f} ms, min {min(t):.2f}, "
+              f"p95 {p95:.2f}, max {max(t):.2f} ms ({len(t)} calls, {torch.get_num_threads()} threads)")
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -112,11 +113,12 @@ class Agent:
 
 
 def load(run_dir: str | Path, checkpoint: str = "best", device: str | torch.device = "cpu",
-         sampler_steps: int | None = None) -> Agent:
+         sampler_steps: int | None = None, pick: int | None = None) -> Agent:
     """The EMA policy of a training run with its normalisation; nothing is unpickled. `sampler_steps` samples
     with that many denoising steps per chunk instead of the run's (MPD and BESO: diffusion.num_steps, DP-T and DP-C:
     ddpm.num_steps, the one-step MPD: consistency.sample_steps; `registry.SAMPLER_STEPS`): the same weights, as
-    the noise levels the network was trained on do not depend on it.
+    the noise levels the network was trained on do not depend on it. `pick` (the one-step MPD only) samples the
+    steadiest of that many draws per chunk instead of the run's consistency.pick (policies/consistency.py).
 
     Raises InputError for a missing or corrupt file, a checkpoint that belongs to another policy, or sampler steps
     that the policy does not take."""
@@ -139,6 +141,14 @@ def load(run_dir: str | Path, checkpoint: str = "best", device: str | torch.devi
             policy_config = with_sampler_steps(name, policy_config, sampler_steps)
         except ValueError as e:
             raise InputError(f"sampler steps {sampler_steps} for {run_dir}: {e}") from e
+    if pick is not None:
+        if name != "mpd_cm":
+            raise InputError(f"--pick {pick}: only the one-step MPD (mpd_cm) picks among draws; {run_dir} is {name}")
+        try:
+            consistency = dataclasses.replace(policy_config.consistency, pick=pick)
+        except ValueError as e:
+            raise InputError(f"--pick {pick} for {run_dir}: {e}") from e
+        policy_config = dataclasses.replace(policy_config, consistency=consistency)
     policy = build_policy(name, policy_config)
     ckpt = load_checkpoint(run_dir / "checkpoints" / checkpoint, training=False)
     if ckpt["state"].get("policy_name") != name:

@@ -258,6 +258,10 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
                     help="denoising steps per chunk instead of the run's (the same weights; MPD and BESO:"
                          " diffusion.num_steps, DP-T and DP-C: ddpm.num_steps, the one-step MPD:"
                          " consistency.sample_steps); recorded in the result as sampler_steps")
+    ev.add_argument("--pick", type=_positive_int, default=None, metavar="N",
+                    help="the one-step MPD only: sample N draws per chunk in one batched call and execute the"
+                         " steadiest (the chunk that moves least when its noise is nudged), instead of the run's"
+                         " consistency.pick; recorded in the result as pick")
     ev.add_argument("--control-hz", type=float, default=None, metavar="HZ",
                     help="execute each chunk as setpoints at HZ (a multiple of the control rate, e.g. 50 or 250 on"
                          " the 10 Hz tasks): MPD re-decodes its ProDMP, the others interpolate linearly; adds hr_*"
@@ -425,8 +429,10 @@ def _add_distill(sub: argparse._SubParsersAction) -> None:
                     " the teacher's data, split, network sizes and checkpoint selection, starts from the teacher's"
                     " weights, and works with mpdiff eval, report, train --resume and mpdiff.load. Further"
                     " --section.key=value overrides: train.* the loop, consistency.* the distillation (method"
-                    " direct|distillation; for distillation num_levels, target_decay, solver euler|heun,"
-                    " sample_steps), any other policy field (e.g. --optim.lr=5e-5; --net.n_layers above the"
+                    " direct|distillation; sample_steps: network calls per chunk, for direct at the teacher's first"
+                    " levels, each trained onto the teacher's sampler from its own input; for distillation"
+                    " num_levels, target_decay, solver euler|heun), any other policy field (e.g. --optim.lr=5e-5;"
+                    " --net.n_layers above the"
                     " teacher's: a deeper student whose extra layers start as the identity).",
         epilog="examples:\n  mpdiff distill runs/btm-mpd --out runs/btm-mpd-1step\n"
                "  mpdiff eval runs/btm-mpd-1step --task btm --episodes 100\n"
@@ -686,7 +692,7 @@ def _cmd_eval(args: argparse.Namespace, extra: list[str]) -> int:
                         densest=args.densest)
     result = evaluate(args.run, cfg, args.out, checkpoint=args.checkpoint, device=resolve_device(args.device),
                       progress=not args.no_progress, force=args.force, latency_calls=args.latency_calls,
-                      sampler_steps=args.sampler_steps)
+                      sampler_steps=args.sampler_steps, pick=args.pick)
     print(format_result(result))
     print(f"result -> {args.out or Path(args.run) / 'eval' / f'{args.task}.json'}")
     return 0

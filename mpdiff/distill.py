@@ -21,10 +21,11 @@ from mpdiff.policies.base import Policy
 from mpdiff.policies.consistency import ConsistencyConfig
 from mpdiff.train import RunConfig, TrainConfig, load_run_config
 
-# The distillation's own budget and method; everything else is the teacher's. lr: a fine-tune of the teacher's
-# weights. Direct distillation measured better than consistency distillation (docs/experiments/distillation.md:
-# OA 87/100 against 27, the teacher 94; BTM 100/100 against 98, the teacher 100).
-DISTILL_METHOD = "direct"
+# The distillation's own budget, method and sampling; everything else is the teacher's. lr: a fine-tune of the
+# teacher's weights. Direct distillation measured better than consistency distillation (docs/experiments/
+# distillation.md: OA 87/100 against 27, the teacher 94; BTM 100/100 against 98, the teacher 100), and sampling
+# the steadiest of 4 draws better than one (OA 384/400 against 326/400 over four students of a teacher at 94/100).
+DISTILL_CONSISTENCY = {"method": "direct", "pick": 4}
 DISTILL_TRAIN = {"steps": 4000, "val_every": 500, "checkpoint_every": 500}
 DISTILL_OPTIM = {"lr": 2e-4, "warmup_steps": 100}
 
@@ -43,8 +44,11 @@ def distill_config(teacher_run: str | Path, *, checkpoint: str = "last", steps: 
     train_values = merge(merge(to_dict(teacher.train), DISTILL_TRAIN), over.pop("train", {}))
     if steps is not None:
         train_values["steps"] = steps
+    sampling = dict(DISTILL_CONSISTENCY)
+    if over.get("consistency", {}).get("sample_steps", 1) != 1:
+        sampling["pick"] = 1  # it picks among one-step draws only
     consistency = merge(to_dict(ConsistencyConfig()), {"teacher": str(teacher_run), "teacher_checkpoint": checkpoint,
-                                                       "method": DISTILL_METHOD})
+                                                       **sampling})
     policy = merge(merge(teacher.policy, {"optim": DISTILL_OPTIM, "consistency": consistency}), over)
     from mpdiff.policies.registry import POLICIES
 

@@ -229,8 +229,9 @@ def test_direct_distillation_regresses_one_call_onto_the_teachers_whole_sampler_
     from mpdiff.distill import distill_config
     from mpdiff.policies.registry import POLICIES, build_policy
 
-    cfg = distill_config(teacher)  # direct is mpdiff distill's default
-    assert cfg.policy["consistency"]["method"] == "direct"
+    cfg = distill_config(teacher)  # direct is mpdiff distill's default, sampling the steadiest of 4 draws
+    assert cfg.policy["consistency"]["method"] == "direct" and cfg.policy["consistency"]["pick"] == 4
+    cfg = distill_config(teacher, overrides={"consistency.pick": 1})  # predict: the one call the loss trains
     student = build_policy("mpd_cm", from_dict(POLICIES["mpd_cm"][0], cfg.policy))
     initialise_from_teacher(student)
     c = student.config
@@ -244,9 +245,64 @@ def test_direct_distillation_regresses_one_call_onto_the_teachers_whole_sampler_
     assert loss.item() == pytest.approx((out - aim).pow(2).mean().item(), rel=1e-4)
     losses = _adam_losses(student, batch, 20)
     assert np.isfinite(losses).all() and losses[-1] < 0.5 * losses[0]
-    with pytest.raises(ValueError, match="1 step"):
+    with pytest.raises(ValueError, match="at most diffusion.num_steps"):
         mpdiff.make_policy("mpd_cm", obs_dim=2, action_dim=2, preset="tiny",
-                           overrides={"consistency.method": "direct", "consistency.sample_steps": 2})
+                           overrides={"consistency.method": "direct", "consistency.sample_steps": 4})
+    with pytest.raises(ValueError, match="at most diffusion.num_steps"):
+        mpdiff.make_policy("mpd_cm", obs_dim=2, action_dim=2, preset="tiny",
+                           overrides={"consistency.method": "direct", "consistency.sample_steps": 2,
+                                      "consistency.level_stride": 3})
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_a_two_call_direct_student_regresses_each_call_onto_the_teachers_sampler_from_its_input(
+        teacher: Path, stride: int) -> None:
+    """consistency.sample_steps=2 with method direct: half the batch trains the call from sigma_max as above; the
+    other half samples the student's first call, re-noises it to the teacher's level `stride` and regresses the
+    student's call there onto the teacher's Euler steps from that very chunk, written out here step by step. The
+    student's `predict` from the same draws is that second call's chunk."""
+    from mpdiff.config import from_dict
+    from mpdiff.data.toy import bimodal_batch
+    from mpdiff.distill import distill_config
+    from mpdiff.policies.registry import POLICIES, build_policy
+
+    cfg = distill_config(teacher, overrides={"consistency.sample_steps": 2, "consistency.level_stride": stride})
+    student = build_policy("mpd_cm", from_dict(POLICIES["mpd_cm"][0], cfg.policy)).eval()
+    initialise_from_teacher(student)
+    c, teach = student.config, student.teacher()
+    sigmas = c.diffusion.sigmas().tolist()  # the teacher's levels, sigma_max .. sigma_min, 0
+    assert student.sample_levels.tolist() == [sigmas[0], sigmas[stride]] and c.diffusion.sampler == "euler"
+    batch = bimodal_batch(16, c.t_obs, c.t_pred, c.dt, torch.Generator().manual_seed(0))
+    obs, pos, vel = batch["obs"], batch["init_pos"], batch["init_vel"]
+    with torch.no_grad():
+        loss = student.compute_loss(batch, generator=torch.Generator().manual_seed(1))
+        g = torch.Generator().manual_seed(1)
+        shape = (8, c.t_pred, c.action_dim)
+        first, second = slice(0, 8), slice(8, 16)
+        state = student.encode(obs)
+        noise = torch.randn(shape, generator=g)
+        out0, _ = student.consistency(noise * sigmas[0], torch.full((8,), sigmas[0]), state[first], pos[first],
+                                      vel[first])
+        aim0 = teach.predict(obs[first], pos[first], vel[first], generator=torch.Generator().manual_seed(1))
+        after_part0 = g.get_state()
+        noise, eps = torch.randn(shape, generator=g), torch.randn(shape, generator=g)
+        chunk, _ = student.consistency(noise * sigmas[0], torch.full((8,), sigmas[0]), state[second], pos[second],
+                                       vel[second])
+        x = chunk + eps * (sigmas[stride] ** 2 - c.diffusion.sigma_min**2) ** 0.5
+        out1, _ = student.consistency(x, torch.full((8,), sigmas[stride]), state[second], pos[second], vel[second])
+        aim1 = x
+        for sigma, sigma_next in zip(sigmas[stride:-1], sigmas[stride + 1:], strict=True):  # the teacher's Euler
+            denoised, _ = teach.denoise(aim1, torch.full((8,), sigma), state[second], pos[second], vel[second])
+            aim1 = aim1 + (sigma_next - sigma) * (aim1 - denoised) / sigma
+        g.set_state(after_part0)
+        sampled = student.predict(obs[second], pos[second], vel[second], generator=g)
+    expected = 0.5 * (out0 - aim0).pow(2).mean() + 0.5 * (out1 - aim1).pow(2).mean()
+    assert (out1 - aim1).pow(2).mean() > 1e-8  # the second part is not trivially zero
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-4)
+    torch.testing.assert_close(sampled, out1, atol=1e-4, rtol=1e-4)  # its condition is batched: other rounding
+    student.train()
+    losses = _adam_losses(student, batch, 20)
+    assert np.isfinite(losses).all() and losses[-1] < 0.5 * losses[0]
 
 
 def test_the_velocity_term_adds_the_distance_of_the_chunks_velocities(teacher: Path) -> None:
@@ -259,7 +315,7 @@ def test_the_velocity_term_adds_the_distance_of_the_chunks_velocities(teacher: P
     from mpdiff.policies.registry import POLICIES, build_policy
 
     def student(weight: float) -> torch.nn.Module:
-        cfg = distill_config(teacher, overrides={"consistency.velocity_weight": weight})
+        cfg = distill_config(teacher, overrides={"consistency.velocity_weight": weight, "consistency.pick": 1})
         policy = build_policy("mpd_cm", from_dict(POLICIES["mpd_cm"][0], cfg.policy))
         initialise_from_teacher(policy)
         return policy
@@ -323,3 +379,47 @@ def test_a_deeper_student_starts_as_its_teacher_and_trains_its_extra_layers(teac
     assert torch.count_nonzero(extra) > 0
     with pytest.raises(InputError, match="only net.n_layers"):
         initialise_from_teacher(student(**{"net.d_model": 2 * same.config.net.d_model}))
+
+
+def test_steadiest_is_the_draw_whose_chunk_moved_least() -> None:
+    from mpdiff.policies.consistency import steadiest
+
+    rng = np.random.default_rng(0)
+    chunks, twins = rng.normal(size=(5, 4, 12, 2)), rng.normal(size=(5, 4, 12, 2))
+    twins[:, 2] = chunks[:, 2] + 1e-3  # the third draw hardly moves
+    twins[3, 1] = chunks[3, 1]  # ... but in sample 3 the second does not move at all
+    expected = [int(np.argmin([np.sum((c - t) ** 2) for c, t in zip(cs, ts, strict=True)]))
+                for cs, ts in zip(chunks, twins, strict=True)]
+    assert expected == [2, 2, 2, 1, 2]
+    assert steadiest(torch.from_numpy(chunks), torch.from_numpy(twins)).tolist() == expected
+
+
+def test_pick_samples_the_steadiest_of_its_draws_in_one_network_call(teacher: Path, tmp_path: Path) -> None:
+    """consistency.pick = 4: predict draws 4 unit noises and 4 nudges from the generator, calls the network once,
+    and returns the draw whose chunk moves least when its noise is nudged, recomputed here draw by draw through
+    the one-step sampler from each noise; `mpdiff eval --pick` is refused for a multi-step MPD run."""
+    policy = mpdiff.make_policy("mpd_cm", obs_dim=2, action_dim=2, preset="tiny",
+                                overrides={"consistency.method": "direct", "consistency.pick": 4}).eval()
+    c = policy.config
+    obs, pos, vel = torch.randn(3, c.t_obs, 2), torch.randn(3, 2), torch.randn(3, 2)
+    calls = []
+    hook = policy.net.register_forward_hook(lambda *_: calls.append(1))
+    chunk = policy.predict(obs, pos, vel, generator=torch.Generator().manual_seed(0))
+    assert chunk.shape == (3, c.t_pred, 2) and len(calls) == 1
+    hook.remove()
+    g = torch.Generator().manual_seed(0)
+    eps, u = torch.randn(3, 4, c.t_pred, 2, generator=g), torch.randn(3, 4, c.t_pred, 2, generator=g)
+    with torch.no_grad():
+        state = policy.encode(obs)
+        for b in range(3):
+            one = [policy._sample_params(state[b:b + 1].expand(4, -1, -1), pos[b:b + 1].expand(4, -1),
+                                         vel[b:b + 1].expand(4, -1), None, noise)[0] for noise in
+                   (eps[b], eps[b] + c.consistency.pick_delta * u[b])]
+            moved = (one[0] - one[1]).pow(2).flatten(1).sum(1)
+            assert moved.unique().numel() == 4  # no ties: the pick is well defined
+            torch.testing.assert_close(chunk[b], one[0][moved.argmin()], atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="sample_steps must be 1"):
+        mpdiff.make_policy("mpd_cm", obs_dim=2, action_dim=2, preset="tiny",
+                           overrides={"consistency.pick": 4, "consistency.sample_steps": 2})
+    assert main(["eval", str(teacher), "--task", "btm", "--episodes", "1", "--pick", "4",
+                 "--out", str(tmp_path / "r.json"), "--no-progress"]) == 2

@@ -105,11 +105,14 @@ class ScoreDiffusion:
         return levels, self.scalings(levels)[3]
 
     def sample(self, denoise: Callable[[Tensor, Tensor], Tensor], shape: tuple[int, ...], like: Tensor,
-               generator: torch.Generator | None, noise: Tensor | None = None) -> Tensor:
+               generator: torch.Generator | None, noise: Tensor | None = None, start: int = 0,
+               x: Tensor | None = None) -> Tensor:
         """Integrate from unit noise times sigma_max (shape, on like's device and dtype; `noise`, if given, is that
-        unit noise) down to sigma = 0 with the configured sampler; `denoise(x, sigma)` is D."""
-        sigmas = self.config.sigmas()
-        if noise is None:
-            noise = torch.randn(shape, generator=generator, device=like.device, dtype=like.dtype)
-        x = noise * sigmas[0].item()
+        unit noise) down to sigma = 0 with the configured sampler; `denoise(x, sigma)` is D. With `x` (shape) the
+        integration starts from that noisy chunk at the schedule's level `start` instead (the sampler's tail)."""
+        sigmas = self.config.sigmas()[start:]
+        if x is None:
+            if noise is None:
+                noise = torch.randn(shape, generator=generator, device=like.device, dtype=like.dtype)
+            x = noise * sigmas[0].item()
         return get_sampler(self.config.sampler)(denoise, x, sigmas, generator=generator)

@@ -172,13 +172,13 @@ def policy_latency(agent: Agent, episode: Episode, view: TaskView, per_step: int
 def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = None, *, checkpoint: str = "best",
              device: str | torch.device = "cpu", progress: bool = True, latency_calls: int = 200,
              make_env: Callable | None = None, on_chunk: Callable | None = None, force: bool = False,
-             sampler_steps: int | None = None) -> dict:
+             sampler_steps: int | None = None, pick: int | None = None) -> dict:
     """Evaluate a run and write the result files (module docstring); returns the result dict.
     `out` defaults to RUN/eval/TASK.json; an existing result is replaced (with its videos) only with `force`.
     `sampler_steps`: denoising steps per chunk instead of the run's (`mpdiff.load`); the result records the number
-    sampled with and whether it was overridden."""
+    sampled with and whether it was overridden; `pick` likewise the one-step MPD's draws per chunk (`pick`)."""
     run_dir = Path(run_dir)
-    agent = load(run_dir, checkpoint, device, sampler_steps=sampler_steps)
+    agent = load(run_dir, checkpoint, device, sampler_steps=sampler_steps, pick=pick)
     view = task_view(cfg.task)
     out = Path(out) if out is not None else run_dir / "eval" / f"{cfg.task}.json"
     if out.suffix != ".json":
@@ -227,6 +227,7 @@ def evaluate(run_dir: str | Path, cfg: RolloutConfig, out: str | Path | None = N
         "checkpoint": checkpoint, "training_steps": agent.step, "demos": demos, "seed": cfg.seed,
         "sampler_steps": registry_sampler_steps(config["policy_name"], agent.policy.config),
         "sampler_steps_override": sampler_steps is not None,
+        "pick": getattr(getattr(agent.policy.config, "consistency", None), "pick", None),
         "reset_seed": cfg.reset_seed, "episodes": len(records), "workers": cfg.workers, "t_act": t_act,
         "control_hz": cfg.control_hz, "controller": cfg.controller,
         "controller_latency_s": cfg.latency_s, "ensemble_m": cfg.ensemble_m,
@@ -277,6 +278,8 @@ def format_result(result: dict) -> str:
     low, high = result["success_interval"]
     sampled = (f", sampled with {result['sampler_steps']} denoising steps (not the run's)"
                if result.get("sampler_steps_override") else "")
+    if (result.get("pick") or 1) > 1:
+        sampled += f", the steadiest of {result['pick']} draws per chunk"
     lines = [f"{result['task']} / {result['policy']} ({result['preset']}, {result['training_steps']} steps{sampled}): "
              f"success {result['successes']}/{result['episodes']} = {result['success_rate']:.0%} "
              f"(95 % Wilson interval {low:.0%}-{high:.0%}), reset seeds {result.get('reset_seed', 1000)} + i"]

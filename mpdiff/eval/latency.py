@@ -36,10 +36,14 @@ def time_calls(fn: Callable[[], object], calls: int = 200, warmup: int = 20,
 def policy_latency(name: str, preset: str, obs_dim: int, action_dim: int, *, calls: int = 200, warmup: int = 20,
                    dt_out: float | None = None, device: torch.device | None = None, seed: int = 0) -> dict:
     """Latency of `predict` (all denoising steps, ProDMP decode or slicing, input checks) for a fresh policy
-    in eval mode. Weights are random: latency does not depend on their values."""
+    in eval mode; the one-step MPD samples as `mpdiff distill`'s students do (DISTILL_CONSISTENCY). Weights are
+    random: latency does not depend on their values."""
+    from mpdiff.distill import DISTILL_CONSISTENCY
+
     device = device or torch.device("cpu")
     torch.manual_seed(seed)
-    policy = make_policy(name, obs_dim, action_dim, preset).to(device).eval()
+    overrides = {f"consistency.{k}": v for k, v in DISTILL_CONSISTENCY.items()} if name == "mpd_cm" else None
+    policy = make_policy(name, obs_dim, action_dim, preset, overrides).to(device).eval()
     c = policy.config
     g = torch.Generator(device=device).manual_seed(seed)
     obs = torch.randn(1, c.t_obs, obs_dim, device=device)
@@ -49,7 +53,8 @@ def policy_latency(name: str, preset: str, obs_dim: int, action_dim: int, *, cal
     consistency = getattr(c, "consistency", None)  # the one-step MPD: its network calls, not the teacher's steps
     steps = consistency.sample_steps if consistency else (getattr(c, "diffusion", None) or c.ddpm).num_steps
     params = sum(p.numel() for p in policy.parameters() if p.requires_grad)  # not a distilled target network
-    return {"what": f"{name} predict", "policy": name, "preset": preset, "steps": steps,
+    pick = f", steadiest of {consistency.pick}" if consistency and consistency.pick > 1 else ""
+    return {"what": f"{name} predict{pick}", "policy": name, "preset": preset, "steps": steps,
             "params": params, "dt_out": dt_out, **result}
 
 

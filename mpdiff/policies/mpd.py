@@ -159,9 +159,11 @@ class MPDPolicy(Policy):
         return chunk if times is None else self.prodmp.decode(params, init_pos, init_vel, times=times)
 
     def _sample_params(self, state: Tensor, init_pos: Tensor, init_vel: Tensor, generator: torch.Generator | None,
-                       noise: Tensor | None = None) -> tuple[Tensor, Tensor]:
+                       noise: Tensor | None = None, start: int = 0,
+                       x: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """The sampled chunk (B, t_pred, D) and its ProDMP parameters (B, P); `noise` (B, t_pred, D), if given, is
-        the unit noise the sampler starts from (times sigma_max)."""
+        the unit noise the sampler starts from (times sigma_max). With `x` (B, t_pred, D) the sampler starts from
+        that noisy chunk at its level `start` (diffusion.sigmas()[start]) instead."""
         c = self.config
         levels, c_noise = self.diffusion.levels(state.dtype)
         conds = conditions_by_level(self.net, levels, c_noise, self._state(state, init_pos, init_vel))
@@ -172,7 +174,8 @@ class MPDPolicy(Policy):
             chunk, final_params = self.denoise(x, sigma, state, init_pos, init_vel, conds.get(sigma[0].item()))
             return chunk
 
-        chunk = self.diffusion.sample(denoise, (state.shape[0], c.t_pred, c.action_dim), state, generator, noise)
+        chunk = self.diffusion.sample(denoise, (state.shape[0], c.t_pred, c.action_dim), state, generator, noise,
+                                      start, x)
         # The schedule ends at sigma = 0, where every sampler returns the last denoised estimate: that ProDMP.
         return chunk, final_params
 
