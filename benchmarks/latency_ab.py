@@ -6,7 +6,7 @@ alternating, so that a VM whose speed drifts within minutes judges both alike.
 CHANGE: packed (nets/packed.py's oneDNN convolutions, on/off), functional (DecoderBlock._infer against the
 module path), absorbed (the one-step MPD's batched absorbed condition against the plain one), calls (a direct
 one-step MPD student sampling in one call against two: POLICY mpd_cm), pick (a direct one-step MPD sampling one
-draw against the steadiest of 4 and of 8: consistency.pick). Prints the largest output difference
+draw against the steadiest of 2, 4 and 8: consistency.pick). Prints the largest output difference
 between the variants for the same noise and each variant's median and minimum in ms.
 """
 
@@ -49,7 +49,7 @@ def variants(change: str, policy: torch.nn.Module) -> dict:
         def use(n: int) -> None:
             policy.config = dataclasses.replace(policy.config,
                                                 consistency=dataclasses.replace(policy.config.consistency, pick=n))
-        return {f"pick {n}": (lambda n=n: use(n)) for n in (1, 4, 8)}
+        return {f"pick {n}": (lambda n=n: use(n)) for n in (1, 2, 4, 8)}
     raise SystemExit(f"unknown change {change!r}")
 
 
