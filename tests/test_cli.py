@@ -111,7 +111,10 @@ def test_an_interrupted_training_exits_130_saying_how_to_resume(tmp_path) -> Non
     proc = subprocess.Popen([sys.executable, "-m", "mpdiff.cli", "train", "--data", str(OA), "--task", "oa",
                              "--policy", "mpd", "--preset", "tiny", "--steps", "100000", "--checkpoint-every", "5",
                              "--no-progress", "--device", "cpu", "--out", str(run)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            # Ctrl-C reaches it even when pytest itself was started in the background (`cmd &`
+                            # ignores SIGINT, and an ignored signal stays ignored in every child)
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 240
     while time.time() < deadline and not (run / "checkpoints" / "last").is_dir():
         time.sleep(0.05)

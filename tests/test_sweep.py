@@ -153,7 +153,10 @@ def test_a_stopped_sweep_stops_its_parallel_runs(how: str, tmp_path: Path) -> No
     out = tmp_path / "sweep"
     cmd = [sys.executable, "-m", "mpdiff.cli", "sweep", str(grid), "--out", str(out), "--max-parallel", "2",
            "--threads", "1", "--no-progress"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            # Ctrl-C reaches it even when pytest was started in the background (`cmd &` ignores
+                            # SIGINT, and an ignored signal stays ignored in every child)
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 300
     while time.time() < deadline and len(list(out.glob("*/*/*/*/checkpoints/last/state.json"))) < 2:
         time.sleep(0.05)
