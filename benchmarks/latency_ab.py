@@ -6,17 +6,21 @@ alternating, so that a VM whose speed drifts within minutes judges both alike.
 CHANGE: packed (nets/packed.py's oneDNN convolutions, on/off), functional (DecoderBlock._infer against the
 module path), absorbed (the one-step MPD's batched absorbed condition against the plain one), calls (a direct
 one-step MPD student sampling in one call against two: POLICY mpd_cm), pick (a direct one-step MPD sampling one
-draw against the steadiest of 2, 4 and 8: consistency.pick). Prints the largest output difference
-between the variants for the same noise and each variant's median and minimum in ms.
+draw against the steadiest of 2, 4 and 8: consistency.pick), shared (the pick's draws sharing one cross-attention
+memory against a copy of it for each draw: POLICY mpd_cm, pick 4), eval_mode (predict switching the policy to eval
+mode and back on every call against leaving a policy already in eval mode as it is). Prints the largest output
+difference between the variants for the same noise and each variant's median and minimum in ms.
 """
 
 import argparse
+import contextlib
 import dataclasses
 import statistics
 import time
 
 import torch
 
+import mpdiff.policies.base as base
 import mpdiff.policies.consistency as consistency
 from mpdiff.nets import packed
 from mpdiff.nets.transformer import DecoderBlock
@@ -50,12 +54,32 @@ def variants(change: str, policy: torch.nn.Module) -> dict:
             policy.config = dataclasses.replace(policy.config,
                                                 consistency=dataclasses.replace(policy.config.consistency, pick=n))
         return {f"pick {n}": (lambda n=n: use(n)) for n in (1, 2, 4, 8)}
+    if change == "eval_mode":
+        skip = base._eval_mode
+
+        @contextlib.contextmanager
+        def walk(module):  # noqa: ANN001, ANN202 - the switch before: eval() and train() on every call
+            was_training = module.training
+            module.eval()
+            try:
+                yield
+            finally:
+                module.train(was_training)
+        return {"walk": lambda: setattr(base, "_eval_mode", walk), "skip": lambda: setattr(base, "_eval_mode", skip)}
+    if change == "shared":
+        n = policy.config.consistency.pick
+        condition = policy.net.condition
+
+        def repeated(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202 - the memory copied for every draw
+            return [tuple(t.repeat_interleave(2 * n, dim=0) for t in layer) for layer in condition(*args, **kwargs)]
+        return {"repeated": lambda: setattr(policy.net, "condition", repeated),
+                "shared": lambda: setattr(policy.net, "condition", condition)}
     raise SystemExit(f"unknown change {change!r}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("change", choices=("packed", "functional", "absorbed", "calls", "pick"))
+    parser.add_argument("change", choices=("packed", "functional", "absorbed", "calls", "pick", "shared", "eval_mode"))
     parser.add_argument("policy")
     parser.add_argument("preset")
     parser.add_argument("--blocks", type=int, default=20)
@@ -65,7 +89,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     overrides = ({"consistency.method": "direct", "consistency.sample_steps": 2} if args.change == "calls" else
-                 {"consistency.method": "direct"} if args.change == "pick" else None)
+                 {"consistency.method": "direct"} if args.change == "pick" else
+                 {"consistency.method": "direct", "consistency.pick": 4} if args.change == "shared" else None)
     policy = make_policy(args.policy, 16, 4, args.preset, overrides).eval()
     obs, pos, vel = torch.randn(1, policy.config.t_obs, 16), torch.randn(1, 4), torch.randn(1, 4)
     switch = variants(args.change, policy)

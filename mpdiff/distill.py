@@ -62,7 +62,8 @@ def initialise_from_teacher(student: Policy) -> None:
     """`initialise` for `mpdiff.train.train`: the student's network, target network and observation encoder <- the
     teacher's EMA weights. A transformer student with more decoder layers than its teacher (`--net.n_layers`)
     gets the teacher's layers first and starts its extra ones as the identity, so it starts as the teacher's
-    denoiser too."""
+    denoiser too; one with fewer gets the teacher's first layers (and the readout after the last), a faster student
+    that starts further from the teacher."""
     teacher = student.teacher()
     with torch.no_grad():
         for net in (student.net, student.target):
@@ -80,9 +81,10 @@ def _load_grown(net: nn.Module, state: dict[str, torch.Tensor], teacher: str) ->
                          f"net.n_layers may differ ({str(error).splitlines()[-1].strip()})") from None
     grown = {int(key.split(".")[1]) for key in missing if key.startswith("blocks.")}
     others = [key for key in missing if not key.startswith("blocks.")]
+    unexpected = [key for key in unexpected if not key.startswith("blocks.")]  # a shorter student's dropped layers
     if unexpected or others:
         raise InputError(f"{teacher}: the student's network does not fit the teacher's weights: only net.n_layers "
-                         f"may grow (missing {others[:3]}, unexpected {unexpected[:3]})")
+                         f"may differ (missing {others[:3]}, unexpected {unexpected[:3]})")
     for i in sorted(grown):
         block = net.blocks[i]
         for layer in (block.self_attn.proj, block.cross_attn.proj, block.mlp[3]):

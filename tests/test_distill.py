@@ -346,8 +346,8 @@ def test_the_velocity_term_adds_the_distance_of_the_chunks_velocities(teacher: P
 
 def test_a_deeper_student_starts_as_its_teacher_and_trains_its_extra_layers(teacher: Path) -> None:
     """--net.n_layers above the teacher's: the teacher's layers come first, the extra ones start as the identity,
-    so the student's first call equals a same-size student's; a training step moves the extra layers; a student
-    of another width is refused with a clear error."""
+    so the student's first call equals a same-size student's; a training step moves the extra layers; below it, the
+    student keeps the teacher's first layers; a student of another width is refused with a clear error."""
     from mpdiff.config import from_dict
     from mpdiff.data.toy import bimodal_batch
     from mpdiff.distill import distill_config
@@ -377,6 +377,11 @@ def test_a_deeper_student_starts_as_its_teacher_and_trains_its_extra_layers(teac
     batch = bimodal_batch(8, c.t_obs, c.t_pred, c.dt, torch.Generator().manual_seed(0))
     _adam_losses(deep, batch, 2)
     assert torch.count_nonzero(extra) > 0
+    # below the teacher's: its first layers and the readout after its last
+    shallow = student(**{"net.n_layers": layers - 1})
+    initialise_from_teacher(shallow)
+    state, taught = shallow.net.state_dict(), same.teacher().net.state_dict()
+    assert len(shallow.net.blocks) == layers - 1 and all(torch.equal(state[k], taught[k]) for k in state)
     with pytest.raises(InputError, match="only net.n_layers"):
         initialise_from_teacher(student(**{"net.d_model": 2 * same.config.net.d_model}))
 

@@ -448,6 +448,45 @@ def test_the_functional_inference_block_equals_the_module_block(name: str, monke
                                rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("form", ["training", "plain", "absorbed"])
+@pytest.mark.parametrize("variant", [{}, {"adaln": True}, {"memory_mask": True}])
+def test_a_memory_shared_by_several_draws_equals_the_memory_copied_for_each(form: str, variant: dict) -> None:
+    # The one-step MPD's pick runs several draws of one observation in one call: their rows share the memory of
+    # that observation in the cross-attention (and its adaLN modulation) instead of a copy for each draw.
+    from mpdiff.nets.transformer import CausalTransformer, TransformerConfig
+
+    torch.manual_seed(0)
+    variant = dict(variant)
+    mask = variant.pop("memory_mask", False)
+    cfg = TransformerConfig(n_layers=2, n_heads=2, d_model=16, dropout_attn=0.0, **variant)
+    net = CausalTransformer(cfg, 2, 3, 3, 5, 7, readout="all", memory_mask=mask).train(form == "training")
+    if cfg.adaln:
+        for layer in net.modulation:  # open the zero-initialised gates, so that the modulation matters
+            torch.nn.init.normal_(layer.weight, std=0.1)
+    draws, obs, c_noise = 3, torch.randn(2, 3, 3), torch.rand(2)
+    x = torch.randn(2 * draws, 5, 2)
+    shared = net.condition(c_noise, obs, absorbed=form == "absorbed")
+    copied = [tuple(t.repeat_interleave(draws, dim=0) for t in layer) for layer in shared]
+    out = net(x, None, None, cond=shared)
+    assert out.shape == (2 * draws, 5, 7)
+    torch.testing.assert_close(out, net(x, None, None, cond=copied), rtol=1e-5, atol=1e-6)
+    # and each draw alone with its observation gives the same row
+    torch.testing.assert_close(out[draws:2 * draws], net(x[draws:2 * draws], c_noise[1:].expand(draws),
+                                                         obs[1:].expand(draws, -1, -1)), rtol=1e-5, atol=1e-6)
+
+
+def test_predict_leaves_a_training_policy_training_and_samples_without_dropout() -> None:
+    # predict switches a policy in training mode to eval mode for the call (no dropout) and back; one already in
+    # eval mode it uses as it is (switching walks every submodule, 0.7 ms of the one-step MPD's predict).
+    policy = mpdiff.make_policy("mpd", obs_dim=3, action_dim=2, preset="tiny", overrides={"net": {"dropout_attn": 0.5}})
+    obs, pos, vel = torch.randn(2, 3, 3), torch.randn(2, 2), torch.randn(2, 2)
+    training = policy.train().predict(obs, pos, vel, generator=torch.Generator().manual_seed(0))
+    assert policy.training and all(m.training for m in policy.modules())
+    evaluated = policy.eval().predict(obs, pos, vel, generator=torch.Generator().manual_seed(0))
+    assert not any(m.training for m in policy.modules())
+    torch.testing.assert_close(training, evaluated, rtol=0, atol=0)
+
+
 @pytest.mark.parametrize("name", ["beso", "dp_t", "dp_c"])
 def test_relative_action_frames_move_the_chunk_with_the_current_action(name: str) -> None:
     # action_frame "relative": the network denoises (a - a_{t-1}) * relative_scale, so with the observations and

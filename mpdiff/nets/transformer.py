@@ -110,8 +110,16 @@ class CrossAttention(nn.Module):
         return score_map, score_bias, value_map
 
     def forward(self, x: Tensor, kv: tuple[Tensor, ...], mask: Tensor | None = None) -> Tensor:
-        """x (B, T, E) and `memory_kv` (training or inference) or `absorb` (inference) of the memory -> (B, T, E)."""
+        """x (B, T, E) and `memory_kv` (training or inference) or `absorb` (inference) of the memory -> (B, T, E).
+
+        The memory may hold b samples, b dividing B: then rows i r .. (i + 1) r - 1 of x (r = B / b) all attend to
+        memory i (several draws for one observation), computed as b rows of r T queries, without copying it."""
         B, T, E = x.shape
+        b = kv[0].shape[0]
+        if b != B:
+            r = B // b
+            mask = None if mask is None else mask.repeat(r, 1)
+            return self.forward(x.reshape(b, r * T, E), kv, mask).view(B, T, E)
         if len(kv) == 3:
             score_map, score_bias, value_map = kv
             scores = (torch.baddbmm(score_bias, x, score_map)).view(B, T, self.n_heads, -1)  # (B, T, nh, S)
@@ -151,6 +159,7 @@ class DecoderBlock(nn.Module):
             x = x + self.drop(self.cross_attn(self.ln_cross(x), kv, mask))
             return x + self.drop(self.mlp(self.ln_mlp(x)))
         *kv, mod = kv  # shift, scale and gate of the self-attention and of the MLP branch (adaLN-Zero)
+        mod = mod.repeat_interleave(x.shape[0] // mod.shape[0], dim=0)  # a memory shared by draws (CrossAttention)
         shift_a, scale_a, gate_a, shift_m, scale_m, gate_m = mod[:, None].chunk(6, dim=-1)
         x = residual + gate_a * self.drop(self.self_attn(self.ln_self(x) * (1 + scale_a) + shift_a, last_only))
         x = x + self.drop(self.cross_attn(self.ln_cross(x), tuple(kv), mask))

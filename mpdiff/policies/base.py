@@ -309,10 +309,14 @@ class Policy(nn.Module):
 
 @contextlib.contextmanager
 def _eval_mode(module: nn.Module) -> Iterator[None]:
-    """Evaluate with dropout off, then restore the module's training flag."""
-    was_training = module.training
+    """Evaluate with dropout off, then restore the module's training flag. A module already in eval mode (as
+    `mpdiff.load` returns a policy) is left as it is: `eval()` and `train()` walk every submodule, which took
+    0.7 ms per call for the one-step MPD's 172 modules, a quarter of its batch-1 predict."""
+    if not module.training:
+        yield
+        return
     module.eval()
     try:
         yield
     finally:
-        module.train(was_training)
+        module.train(True)

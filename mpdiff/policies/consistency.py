@@ -288,11 +288,10 @@ class MPDConsistencyPolicy(MPDPolicy):
         eps = torch.randn(shape, generator=generator, device=state.device, dtype=state.dtype)
         u = torch.randn(shape, generator=generator, device=state.device, dtype=state.dtype)
         x = torch.cat([eps, eps + c.consistency.pick_delta * u], dim=1).flatten(0, 1) * sigma  # (B 2n, t_pred, D)
-        # The condition depends on the sample only: computed for B rows, then repeated for the 2 pick draws (the
-        # absorbed form measured slower here: 3.23 against 3.14 ms, cpu size, pick 4, interleaved A/B)
+        # The condition depends on the sample only: computed for B rows, which the 2 pick draws of each share in
+        # the cross-attention (the absorbed form measured slower here: 3.23 against 3.14 ms, cpu size, pick 4)
         sigmas = torch.full((B,), sigma, device=state.device, dtype=state.dtype)
         cond = self.net.condition(self.diffusion.scalings(sigmas)[3], self._state(state, init_pos, init_vel))
-        cond = [tuple(t.repeat_interleave(2 * n, dim=0) for t in layer) for layer in cond]
         rows = [t.repeat_interleave(2 * n, dim=0) for t in (sigmas, state, init_pos, init_vel)]
         chunk, params = self.consistency(x, *rows, cond=cond)
         chunk, params = chunk.view(B, 2 * n, *chunk.shape[1:]), params.view(B, 2 * n, -1)
