@@ -66,11 +66,14 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _add_threads(parser: argparse.ArgumentParser) -> None:
+def _add_threads(parser: argparse.ArgumentParser, spin: bool = False) -> None:
     parser.add_argument("--threads", type=_positive_int, default=DEFAULT_THREADS, metavar="N",
                         help="torch threads of this process and the ones it starts. 1 holds up when other jobs share"
                              " the cores; on 2 idle cores 2 trained 1.5x faster, beside one other job 0.8x as fast"
-                             " (docs/experiments/threads.md). Recorded beside every timing with the load average")
+                             " (docs/experiments/threads.md). Recorded beside every timing with the load average" +
+                             ("; idle threads spin a while before sleeping (OpenMP's default; the other commands set"
+                              " OMP_WAIT_POLICY=PASSIVE: at batch 1 on 2 threads paper MPD took 2-2.7x as long), so"
+                              " give this command its cores" if spin else ""))
 
 
 def _add_source(parser: argparse.ArgumentParser, flag: str = "--format") -> None:
@@ -138,7 +141,7 @@ def _add_latency(sub: argparse._SubParsersAction) -> None:
                      help="also decode/interpolate the chunk every S seconds (e.g. 0.001 for 1 kHz)")
     lat.add_argument("--device", default="cpu", metavar="DEV",
                      help="auto, cpu or cuda (default cpu, unlike train's auto: the table is the CPU's unless asked)")
-    _add_threads(lat)
+    _add_threads(lat, spin=True)
     lat.add_argument("--json", default=None, metavar="FILE", help="also write the rows and machine as JSON")
 
 
@@ -472,7 +475,7 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
                     help="the baselines: average overlapping chunks with ACT's temporal ensembling, weights exp(-M i)"
                          " (ACT: 0.01); default: linear interpolation through each chunk")
     sv.add_argument("--device", default="cpu", metavar="DEV", help="cpu or cuda")
-    _add_threads(sv)
+    _add_threads(sv, spin=True)
 
 
 def _add_bench(sub: argparse._SubParsersAction) -> None:
@@ -845,6 +848,11 @@ COMMANDS = {"latency": _cmd_latency, "train": _cmd_train, "info": _cmd_info, "co
             "distill": _cmd_distill}
 
 
+# Commands that time or serve batch-1 inference on cores of their own: idle OpenMP threads spin a while before they
+# sleep, as OpenMP's default, instead of sleeping at once (runtime.set_threads).
+SPINNING_COMMANDS = ("latency", "serve")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `mpdiff` script: 0 success, 2 bad input or usage (one line on stderr), 1 a bug,
     130 interrupted (Ctrl-C or SIGTERM; one line on stderr)."""
@@ -858,7 +866,7 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, "threads", None) is not None:  # before torch loads: its OpenMP reads these once
             from mpdiff.runtime import set_threads
 
-            set_threads(args.threads)
+            set_threads(args.threads, spin=args.command in SPINNING_COMMANDS)
         return COMMANDS[args.command](args, extra)
     except SystemExit as e:  # --help and --version
         return e.code if isinstance(e.code, int) else 0

@@ -20,16 +20,20 @@ DEVICES = ("auto", "cpu", "cuda")
 DEFAULT_THREADS = 1
 
 
-def set_threads(threads: int | None) -> int:
+def set_threads(threads: int | None, spin: bool = False) -> int:
     """Use `threads` torch intra-op threads in this process (None: DEFAULT_THREADS) and hand the same to the
-    processes it starts (OMP_NUM_THREADS); idle OpenMP threads sleep instead of spinning (OMP_WAIT_POLICY=PASSIVE,
-    read when torch first loads, so it applies to child processes and to this one only if torch is not loaded
-    yet). Returns the number of threads."""
+    processes it starts (OMP_NUM_THREADS). Idle OpenMP threads sleep at once (OMP_WAIT_POLICY=PASSIVE) unless the
+    user set the variable or `spin` keeps the OpenMP runtime's default, which spins a while before sleeping: for the
+    batch-1 latency of `mpdiff latency` and `mpdiff serve` on cores of their own, where waking a sleeping thread for
+    each of a chunk's few hundred small operations made paper MPD 2-2.7x slower at 2 threads
+    (docs/experiments/latency.md). The variable is read when torch first loads, so it applies to child processes and
+    to this one only if torch is not loaded yet. Returns the number of threads."""
     threads = DEFAULT_THREADS if threads is None else int(threads)
     if threads < 1:
         raise InputError(f"--threads: must be >= 1, got {threads}")
     os.environ["OMP_NUM_THREADS"] = str(threads)
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    if not spin:
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     import torch
 
     torch.set_num_threads(threads)
@@ -70,7 +74,8 @@ def cpu_model() -> str:
 
 
 def machine_info(device: torch.device | None = None) -> dict:
-    """CPU model, cores, torch threads, the load average, torch's version, and the GPU's name when the device is
+    """CPU model, cores, torch threads and OpenMP's wait policy, the load average, torch's version, and the GPU's
+    name when the device is
     CUDA: what every reported timing is read beside."""
     import torch
 
@@ -78,6 +83,7 @@ def machine_info(device: torch.device | None = None) -> dict:
         "cpu": cpu_model(),
         "cores": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),  # None: the OpenMP runtime's default
         "load_average": load_average(),
         "torch": torch.__version__,
         "python": platform.python_version(),

@@ -145,6 +145,17 @@ def test_every_computing_command_takes_threads_and_sets_them_before_torch(monkey
         assert set_threads(2) == 2 and torch.get_num_threads() == 2
         assert os.environ["OMP_NUM_THREADS"] == "2" and os.environ["OMP_WAIT_POLICY"] == "PASSIVE"
         info = machine_info()
-        assert info["torch_threads"] == 2 and info["load_average"] is not None
+        assert info["torch_threads"] == 2 and info["load_average"] is not None and info["omp_wait_policy"] == "PASSIVE"
+        # latency and serve time batch-1 inference on cores of their own: OpenMP's default (spin, then sleep),
+        # or what the user set
+        monkeypatch.delenv("OMP_WAIT_POLICY")
+        set_threads(2, spin=True)
+        assert "OMP_WAIT_POLICY" not in os.environ and machine_info()["omp_wait_policy"] is None
+        monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
+        set_threads(2, spin=True)
+        assert os.environ["OMP_WAIT_POLICY"] == "ACTIVE"
     finally:
         torch.set_num_threads(before)
+    from mpdiff.cli import SPINNING_COMMANDS
+
+    assert set(SPINNING_COMMANDS) == {"latency", "serve"}

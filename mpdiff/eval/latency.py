@@ -76,7 +76,8 @@ def prodmp_latency(*, dense_dt: float | None = None, calls: int = 200, warmup: i
 def format_table(rows: list[dict], machine: dict) -> str:
     """A plain-text table of latency rows with the machine named on top."""
     head = (f"machine: {machine['cpu']}, {machine['cores']} cores, torch {machine['torch']} "
-            f"({machine['torch_threads']} threads), load average {machine.get('load_average')}, "
+            f"({machine['torch_threads']} threads, OMP_WAIT_POLICY {machine.get('omp_wait_policy') or 'unset'}), "
+            f"load average {machine.get('load_average')}, "
             f"device {machine['device']}"
             + (f" ({machine['gpu']})" if machine.get("gpu") else ""))
     columns = (f"{'what':<38} {'preset':<6} {'steps':>5} {'params':>10} {'min ms':>9} {'median ms':>10} {'p95 ms':>9}"
