@@ -72,7 +72,7 @@ def _add_threads(parser: argparse.ArgumentParser, spin: bool = False) -> None:
                              " the cores; on 2 idle cores 2 trained 1.5x faster, beside one other job 0.8x as fast"
                              " (docs/experiments/threads.md). Recorded beside every timing with the load average" +
                              ("; idle threads spin a while before sleeping (OpenMP's default; the other commands set"
-                              " OMP_WAIT_POLICY=PASSIVE: at batch 1 on 2 threads paper MPD took 2-2.7x as long), so"
+                              " OMP_WAIT_POLICY=PASSIVE: at batch 1 on 2 threads paper MPD took 1.8-2.7x as long), so"
                               " give this command its cores" if spin else ""))
 
 
@@ -437,8 +437,8 @@ def _add_distill(sub: argparse._SubParsersAction) -> None:
                     " direct|distillation; sample_steps: network calls per chunk, for direct at the teacher's first"
                     " levels, each trained onto the teacher's sampler from its own input; for distillation"
                     " num_levels, target_decay, solver euler|heun), any other policy field (e.g. --optim.lr=5e-5;"
-                    " --net.n_layers above the"
-                    " teacher's: a deeper student whose extra layers start as the identity).",
+                    " --net.n_layers above the teacher's: a deeper student whose extra layers start as the"
+                    " identity; below it: a shallower one with the teacher's first layers).",
         epilog="examples:\n  mpdiff distill runs/btm-mpd --out runs/btm-mpd-1step\n"
                "  mpdiff eval runs/btm-mpd-1step --task btm --episodes 100\n"
                "  mpdiff distill runs/btm-mpd --out runs/btm-mpd-1step   # again: resumes it")

@@ -73,7 +73,8 @@ def initialise_from_teacher(student: Policy) -> None:
 
 def _load_grown(net: nn.Module, state: dict[str, torch.Tensor], teacher: str) -> None:
     """net <- state; decoder blocks that state lacks get zero output projections on their three residual branches
-    (self-attention, cross-attention, MLP), which makes each of them the identity."""
+    (self-attention, cross-attention, MLP), which makes each of them the identity; blocks that net lacks are
+    dropped."""
     try:
         missing, unexpected = net.load_state_dict(state, strict=False)
     except RuntimeError as error:  # a size mismatch

@@ -25,7 +25,7 @@ def set_threads(threads: int | None, spin: bool = False) -> int:
     processes it starts (OMP_NUM_THREADS). Idle OpenMP threads sleep at once (OMP_WAIT_POLICY=PASSIVE) unless the
     user set the variable or `spin` keeps the OpenMP runtime's default, which spins a while before sleeping: for the
     batch-1 latency of `mpdiff latency` and `mpdiff serve` on cores of their own, where waking a sleeping thread for
-    each of a chunk's few hundred small operations made paper MPD 2-2.7x slower at 2 threads
+    each of a chunk's few hundred small operations made paper MPD 1.8-2.7x slower at 2 threads
     (docs/experiments/latency.md). The variable is read when torch first loads, so it applies to child processes and
     to this one only if torch is not loaded yet. Returns the number of threads."""
     threads = DEFAULT_THREADS if threads is None else int(threads)
