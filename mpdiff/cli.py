@@ -66,7 +66,13 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _add_threads(parser: argparse.ArgumentParser, spin: bool = False) -> None:
+# Commands that time or serve batch-1 inference on cores of their own: idle OpenMP threads spin a while before they
+# sleep, as OpenMP's default, instead of sleeping at once (runtime.set_threads).
+SPINNING_COMMANDS = ("latency", "serve")
+
+
+def _add_threads(parser: argparse.ArgumentParser, command: str = "") -> None:
+    spin = command in SPINNING_COMMANDS
     parser.add_argument("--threads", type=_positive_int, default=DEFAULT_THREADS, metavar="N",
                         help="torch threads of this process and the ones it starts. 1 holds up when other jobs share"
                              " the cores; on 2 idle cores 2 trained 1.5x faster, beside one other job 0.8x as fast"
@@ -141,7 +147,7 @@ def _add_latency(sub: argparse._SubParsersAction) -> None:
                      help="also decode/interpolate the chunk every S seconds (e.g. 0.001 for 1 kHz)")
     lat.add_argument("--device", default="cpu", metavar="DEV",
                      help="auto, cpu or cuda (default cpu, unlike train's auto: the table is the CPU's unless asked)")
-    _add_threads(lat, spin=True)
+    _add_threads(lat, "latency")
     lat.add_argument("--json", default=None, metavar="FILE", help="also write the rows and machine as JSON")
 
 
@@ -475,7 +481,7 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
                     help="the baselines: average overlapping chunks with ACT's temporal ensembling, weights exp(-M i)"
                          " (ACT: 0.01); default: linear interpolation through each chunk")
     sv.add_argument("--device", default="cpu", metavar="DEV", help="cpu or cuda")
-    _add_threads(sv, spin=True)
+    _add_threads(sv, "serve")
 
 
 def _add_bench(sub: argparse._SubParsersAction) -> None:
@@ -846,11 +852,6 @@ COMMANDS = {"latency": _cmd_latency, "train": _cmd_train, "info": _cmd_info, "co
             "demos": _cmd_demos, "eval": _cmd_eval, "eval-demos": _cmd_eval_demos, "report": _cmd_report,
             "quickstart": _cmd_quickstart, "sweep": _cmd_sweep, "bench": _cmd_bench, "serve": _cmd_serve,
             "distill": _cmd_distill}
-
-
-# Commands that time or serve batch-1 inference on cores of their own: idle OpenMP threads spin a while before they
-# sleep, as OpenMP's default, instead of sleeping at once (runtime.set_threads).
-SPINNING_COMMANDS = ("latency", "serve")
 
 
 def main(argv: list[str] | None = None) -> int:
