@@ -8,7 +8,8 @@ module path), absorbed (the one-step MPD's batched absorbed condition against th
 one-step MPD student sampling in one call against two: POLICY mpd_cm), pick (a direct one-step MPD sampling one
 draw against the steadiest of 2, 4 and 8: consistency.pick), shared (the pick's draws sharing one cross-attention
 memory against a copy of it for each draw: POLICY mpd_cm, pick 4), eval_mode (predict switching the policy to eval
-mode and back on every call against leaving a policy already in eval mode as it is). Prints the largest output
+mode and back on every call against leaving a policy already in eval mode as it is), compiled (the network through
+inductor, nets/compiled.py, against the eager network; the first call compiles, 20-100 s). Prints the largest output
 difference between the variants for the same noise and each variant's median and minimum in ms.
 """
 
@@ -22,7 +23,7 @@ import torch
 
 import mpdiff.policies.base as base
 import mpdiff.policies.consistency as consistency
-from mpdiff.nets import packed
+from mpdiff.nets import compiled, packed
 from mpdiff.nets.transformer import DecoderBlock
 from mpdiff.policies.registry import make_policy
 
@@ -74,12 +75,27 @@ def variants(change: str, policy: torch.nn.Module) -> dict:
             return [tuple(t.repeat_interleave(2 * n, dim=0) for t in layer) for layer in condition(*args, **kwargs)]
         return {"repeated": lambda: setattr(policy.net, "condition", repeated),
                 "shared": lambda: setattr(policy.net, "condition", condition)}
+    if change == "compiled":
+        if not compiled.compile_network(policy.net):
+            raise SystemExit(f"{type(policy.net).__name__} stays eager (nets/compiled.py): nothing to compare")
+        entered: list = []
+
+        def eager() -> None:
+            if not entered:
+                entered.append(compiled.eager(policy.net))
+                entered[0].__enter__()
+
+        def fast() -> None:
+            if entered:
+                entered.pop().__exit__(None, None, None)
+        return {"eager": eager, "compiled": fast}
     raise SystemExit(f"unknown change {change!r}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("change", choices=("packed", "functional", "absorbed", "calls", "pick", "shared", "eval_mode"))
+    parser.add_argument("change", choices=("packed", "functional", "absorbed", "calls", "pick", "shared", "eval_mode",
+                                               "compiled"))
     parser.add_argument("policy")
     parser.add_argument("preset")
     parser.add_argument("--blocks", type=int, default=20)

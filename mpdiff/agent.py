@@ -15,6 +15,7 @@ from mpdiff.data.normalize import Normalizer
 from mpdiff.data.spec import DatasetSpec
 from mpdiff.data.windows import features
 from mpdiff.errors import InputError
+from mpdiff.nets.compiled import compile_network
 from mpdiff.policies.base import Policy
 from mpdiff.policies.registry import POLICIES, build_policy, with_sampler_steps
 
@@ -69,6 +70,16 @@ class Agent:
         return {key: resize_frames(np.stack([np.asarray(h[key])[-self.t_obs:] for h in histories]), size)
                 .to(self.device) for key in self.spec.image_keys}
 
+    def warm_up(self) -> None:
+        """One batch-1 call on zero inputs, so that a compiled network (`load(compile=True)`) is built before
+        the first real call."""
+        c = self.policy.config
+        zeros = lambda *shape: torch.zeros(*shape, device=self.device)  # noqa: E731
+        images = {key: torch.zeros(1, c.t_obs, 3, *c.images.resize, dtype=torch.uint8, device=self.device)
+                  for key in self.spec.image_keys} or None
+        self.policy.predict(zeros(1, c.t_obs, c.obs_dim), zeros(1, c.action_dim), zeros(1, c.action_dim),
+                            images=images)
+
     def act(self, history: dict[str, np.ndarray], *, dt_out: float | None = None,
             generator: torch.Generator | None = None) -> np.ndarray:
         """The next chunk in raw units.
@@ -113,12 +124,14 @@ class Agent:
 
 
 def load(run_dir: str | Path, checkpoint: str = "best", device: str | torch.device = "cpu",
-         sampler_steps: int | None = None, pick: int | None = None) -> Agent:
+         sampler_steps: int | None = None, pick: int | None = None, compile: bool = False) -> Agent:
     """The EMA policy of a training run with its normalisation; nothing is unpickled. `sampler_steps` samples
     with that many denoising steps per chunk instead of the run's (MPD and BESO: diffusion.num_steps, DP-T and DP-C:
     ddpm.num_steps, the one-step MPD: consistency.sample_steps; `registry.SAMPLER_STEPS`): the same weights, as
     the noise levels the network was trained on do not depend on it. `pick` (the one-step MPD only) samples the
     steadiest of that many draws per chunk instead of the run's consistency.pick (policies/consistency.py).
+    `compile` runs the network through torch.compile's inductor (nets/compiled.py: about 2x faster at batch 1 on
+    a CPU, the same numbers to rounding); the first call of each batch size compiles it (20-100 s, `warm_up`).
 
     Raises InputError for a missing or corrupt file, a checkpoint that belongs to another policy, or sampler steps
     that the policy does not take."""
@@ -163,4 +176,6 @@ def load(run_dir: str | Path, checkpoint: str = "best", device: str | torch.devi
     spec = from_dict(DatasetSpec, config["dataset"])
     agent = Agent(policy.to(device), normalizer, spec, run_dir)
     agent.step = ckpt["state"].get("step")
+    if compile:
+        compile_network(policy.net)
     return agent

@@ -147,6 +147,10 @@ def _add_latency(sub: argparse._SubParsersAction) -> None:
                      help="also decode/interpolate the chunk every S seconds (e.g. 0.001 for 1 kHz)")
     lat.add_argument("--device", default="cpu", metavar="DEV",
                      help="auto, cpu or cuda (default cpu, unlike train's auto: the table is the CPU's unless asked)")
+    lat.add_argument("--compile", default="off", choices=("off", "on", "both"),
+                     help="run the networks through torch.compile's inductor (max-autotune, C++ wrapper, frozen"
+                          " weights; needs a C++ compiler): off, on, or both, one row each. Compiling takes 20-100 s"
+                          " per policy, timed apart as compile_s in --json (docs/experiments/latency.md)")
     _add_threads(lat, "latency")
     lat.add_argument("--json", default=None, metavar="FILE", help="also write the rows and machine as JSON")
 
@@ -481,6 +485,9 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
                     help="the baselines: average overlapping chunks with ACT's temporal ensembling, weights exp(-M i)"
                          " (ACT: 0.01); default: linear interpolation through each chunk")
     sv.add_argument("--device", default="cpu", metavar="DEV", help="cpu or cuda")
+    sv.add_argument("--compile", action="store_true",
+                    help="run the network through torch.compile's inductor: about 2x faster plans at batch 1 on a"
+                         " CPU, compiled (20-100 s, needs a C++ compiler) before serving")
     _add_threads(sv, "serve")
 
 
@@ -673,14 +680,18 @@ def _cmd_latency(args: argparse.Namespace, extra: list[str]) -> int:
     presets = PRESET_NAMES if args.preset == "all" else (args.preset,)
     rows = [prodmp_latency(calls=args.calls, warmup=args.warmup, device=device),
             prodmp_latency(dense_dt=0.001, calls=args.calls, warmup=args.warmup, device=device)]
+    compiles = {"off": (False,), "on": (True,), "both": (False, True)}[args.compile]
     for preset in presets:
         for name in names:
-            rows.append(policy_latency(name, preset, args.obs_dim, args.action_dim, calls=args.calls,
-                                       warmup=args.warmup, device=device))
-            if args.dt_out:
-                rows.append(policy_latency(name, preset, args.obs_dim, args.action_dim, calls=args.calls,
-                                           warmup=args.warmup, dt_out=args.dt_out, device=device))
-            print(format_table(rows[-1:], machine_info(device)).splitlines()[-1], file=sys.stderr, flush=True)
+            for compile in compiles:
+                for dt_out in (None, args.dt_out) if args.dt_out else (None,):
+                    row = policy_latency(name, preset, args.obs_dim, args.action_dim, calls=args.calls,
+                                         warmup=args.warmup, dt_out=dt_out, device=device, compile=compile)
+                    if compile and not row["compiled"] and args.compile == "both":
+                        continue  # a U-Net stays eager (nets/compiled.py): its row is there already
+                    rows.append(row)
+                    print(format_table(rows[-1:], machine_info(device)).splitlines()[-1], file=sys.stderr,
+                          flush=True)
     machine = machine_info(device)
     print(format_table(rows, machine))
     if args.json:
@@ -826,7 +837,10 @@ def _cmd_serve(args: argparse.Namespace, extra: list[str]) -> int:
     if extra:
         raise InputError(f"unrecognized arguments: {' '.join(extra)}")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    agent = load(args.run, checkpoint=args.checkpoint, device=resolve_device(args.device))
+    agent = load(args.run, checkpoint=args.checkpoint, device=resolve_device(args.device), compile=args.compile)
+    if args.compile:
+        print("compiling the network (20-100 s) ...", flush=True)
+        agent.warm_up()
     server = Server(agent, f"tcp://{args.host}:{args.port}", rate_hz=args.rate_hz, ensemble_m=args.ensemble_m)
     print(f"serving {args.run} ({agent.policy.config.__class__.__name__}) on {server.address}; Ctrl-C stops",
           flush=True)

@@ -8,6 +8,7 @@ from collections.abc import Callable
 
 import torch
 
+from mpdiff.nets.compiled import compile_network
 from mpdiff.policies.registry import make_policy
 from mpdiff.prodmp import ProDMP
 
@@ -34,10 +35,13 @@ def time_calls(fn: Callable[[], object], calls: int = 200, warmup: int = 20,
 
 
 def policy_latency(name: str, preset: str, obs_dim: int, action_dim: int, *, calls: int = 200, warmup: int = 20,
-                   dt_out: float | None = None, device: torch.device | None = None, seed: int = 0) -> dict:
+                   dt_out: float | None = None, device: torch.device | None = None, seed: int = 0,
+                   compile: bool = False) -> dict:
     """Latency of `predict` (all denoising steps, ProDMP decode or slicing, input checks) for a fresh policy
     in eval mode; the one-step MPD samples as `mpdiff distill`'s students do (DISTILL_CONSISTENCY). Weights are
-    random: latency does not depend on their values."""
+    random: latency does not depend on their values. With `compile` the network runs through inductor
+    (nets/compiled.py; a U-Net stays eager, compile_s None); the first call, which compiles it, is timed apart
+    as compile_s."""
     from mpdiff.distill import DISTILL_CONSISTENCY
 
     device = device or torch.device("cpu")
@@ -48,14 +52,20 @@ def policy_latency(name: str, preset: str, obs_dim: int, action_dim: int, *, cal
     g = torch.Generator(device=device).manual_seed(seed)
     obs = torch.randn(1, c.t_obs, obs_dim, device=device)
     init_pos, init_vel = torch.randn(1, action_dim, device=device), torch.randn(1, action_dim, device=device)
+    compile_s = None
+    if compile and compile_network(policy.net):
+        start = time.perf_counter()
+        policy.predict(obs, init_pos, init_vel, dt_out=dt_out, generator=g)
+        compile_s = time.perf_counter() - start
     result = time_calls(lambda: policy.predict(obs, init_pos, init_vel, dt_out=dt_out, generator=g), calls,
                         warmup, device)
     consistency = getattr(c, "consistency", None)  # the one-step MPD: its network calls, not the teacher's steps
     steps = consistency.sample_steps if consistency else (getattr(c, "diffusion", None) or c.ddpm).num_steps
     params = sum(p.numel() for p in policy.parameters() if p.requires_grad)  # not a distilled target network
     pick = f", steadiest of {consistency.pick}" if consistency and consistency.pick > 1 else ""
-    return {"what": f"{name} predict{pick}", "policy": name, "preset": preset, "steps": steps,
-            "params": params, "dt_out": dt_out, **result}
+    return {"what": f"{name} predict{pick}{', compiled' if compile_s is not None else ''}", "policy": name,
+            "preset": preset, "steps": steps, "params": params, "dt_out": dt_out, "compiled": compile_s is not None,
+            "compile_s": compile_s, **result}
 
 
 def prodmp_latency(*, dense_dt: float | None = None, calls: int = 200, warmup: int = 20,

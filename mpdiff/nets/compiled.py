@@ -1,0 +1,111 @@
+"""Inference through torch.compile's inductor, for batch-1 latency on a CPU (issue 21).
+
+`compile_network(net)` replaces a denoising network's `condition` and `forward` (every network here has both,
+nets/conditions.py) by graphs that inductor compiles on their first call with
+
+- max-autotune: each matrix product is timed against inductor's own C++ GEMM templates, which at a dozen rows
+  split the weight's columns over both cores where MKL keeps to one (docs/experiments/latency.md);
+- a C++ wrapper: the graph's kernels are called from generated C++, not from Python;
+- frozen weights: the parameters become constants, folded and pre-packed once.
+
+Same maths, other rounding (about 1e-6 on a chunk; `tests/test_compiled.py`). Measured at batch 1 on 2 cores,
+interleaved with the eager network: paper MPD 2.2x faster, BESO and DP-T about 2x (latency.md). The price is the
+first call of each shape: 20-100 s to compile (inductor keeps its kernels in its cache directory, so a second
+process compiles faster), and inductor needs a C++ compiler and the Python headers. Networks with convolutions
+(the U-Nets) stay eager: inductor's convolutions measured 1.9x slower than packed.py's (DP-C paper 497 against
+257 ms per chunk).
+
+The compiled graph holds the weights as they were at its first call, so it serves only inference: in training
+mode, with autograd on, or once a parameter has been changed in place (`load_state_dict`, an optimiser step), the
+network runs eagerly again.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import shutil
+import sysconfig
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from mpdiff.errors import InputError
+from mpdiff.nets import packed
+
+INDUCTOR_OPTIONS = {"max_autotune": True, "cpp_wrapper": True, "freezing": True}
+METHODS = ("condition", "forward")
+
+
+def compiler_missing() -> str | None:
+    """Why inductor could not build its C++ here (no compiler, no Python headers), or None."""
+    if not any(shutil.which(cc) for cc in ("g++", "c++", "clang++")):
+        return "no C++ compiler (g++, c++ or clang++) on PATH"
+    include = sysconfig.get_paths().get("include")
+    if not include or not (Path(include) / "Python.h").exists():
+        return f"no Python headers (Python.h in {include})"
+    return None
+
+
+def compile_network(net: nn.Module) -> bool:
+    """Compile `net.condition` and `net.forward` for inference, in place. Returns False, leaving net as it is,
+    for a network with convolutions. Raises InputError where inductor cannot build here."""
+    if any(isinstance(m, nn.Conv1d) for m in net.modules()):
+        return False
+    why = compiler_missing()
+    if why:
+        raise InputError(f"--compile: torch.compile's inductor needs a C++ compiler and the Python headers: {why}")
+    for name in METHODS:
+        setattr(net, name, _compiled(net, getattr(net, name)))
+    return True
+
+
+def _compiled(net: nn.Module, eager: Callable[..., Any]) -> Callable[..., Any]:
+    import torch._inductor.config as inductor_config
+
+    graph = torch.compile(eager, dynamic=False)
+    params = list(net.parameters())
+    versions: list[int] = []  # the parameters' versions at the first compiled call
+
+    @functools.wraps(eager)
+    def call(*args: Any, **kwargs: Any) -> Any:
+        if net.training or torch.is_grad_enabled():
+            return eager(*args, **kwargs)
+        now = [p._version for p in params]
+        if not versions:
+            versions.extend(now)
+        elif now != versions:  # the frozen constants are stale
+            return eager(*args, **kwargs)
+        # packed.py's cached oneDNN weights are for eager calls; inductor packs its own.
+        with inductor_config.patch(INDUCTOR_OPTIONS), packed.unpacked():
+            try:
+                return graph(*args, **kwargs)
+            except Exception as e:  # inductor's build errors are long; the first line says what failed
+                if _is_build_error(e):
+                    raise InputError(f"--compile: inductor could not build the network: "
+                                     f"{str(e).strip().splitlines()[0][:300]}") from e
+                raise
+
+    call.eager = eager  # type: ignore[attr-defined]
+    return call
+
+
+def _is_build_error(e: Exception) -> bool:
+    name = type(e).__name__
+    return name in ("BackendCompilerFailed", "CppCompileError", "InductorError") or isinstance(e, OSError)
+
+
+@contextlib.contextmanager
+def eager(net: nn.Module):  # noqa: ANN201 - a context manager
+    """Within the block, a compiled `net` runs its eager methods (to compare both on one network)."""
+    compiled = {name: vars(net)[name] for name in METHODS if name in vars(net)}
+    for name, call in compiled.items():
+        setattr(net, name, call.eager)
+    try:
+        yield net
+    finally:
+        for name, call in compiled.items():
+            setattr(net, name, call)
