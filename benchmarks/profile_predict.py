@@ -1,7 +1,7 @@
 """Where one batch-1 `predict` spends its time (issue 21): torch.profiler's self-time table, and how fast the
 network's matrix products run with their weights hot in cache against cycled from memory.
 
-    python benchmarks/profile_predict.py POLICY PRESET [--calls 20] [--threads 2] [--top 15] [--pick N]
+    python benchmarks/profile_predict.py POLICY PRESET [--calls 20] [--threads 2] [--top 15] [--pick N] [--compile]
     python benchmarks/profile_predict.py --products [--threads 2]
 
 POLICY PRESET: a fresh policy (obs_dim 16, action_dim 4), or `--run RUN [--checkpoint best]` for a trained one
@@ -9,7 +9,8 @@ POLICY PRESET: a fresh policy (obs_dim 16, action_dim 4), or `--run RUN [--check
 calls and divides by the calls, so its rows are milliseconds per chunk; the line above it is the median wall time
 per call with the profiler on. `--products` times `F.linear` at the transformers' shapes (12 rows; 2000 calls in
 5 repeats, the best kept): hot on one weight, and cycling through enough weights (120 MB) that each comes from
-memory, as the weights of a multi-step sampler do once per step.
+memory, as the weights of a multi-step sampler do once per step. `--compile` profiles the network compiled by
+inductor (nets/compiled.py); its kernels then show as one row per graph.
 """
 
 from __future__ import annotations
@@ -74,6 +75,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
     parser.add_argument("--top", type=int, default=15, help="rows of the table")
     parser.add_argument("--products", action="store_true", help="time F.linear hot and cycled instead")
+    parser.add_argument("--compile", action="store_true", help="the network compiled by inductor (nets/compiled.py)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -83,6 +85,10 @@ def main() -> None:
     if not args.run and not (args.policy and args.preset):
         parser.error("give POLICY PRESET or --run RUN")
     policy, inputs = load_policy(args)
+    if args.compile:
+        from mpdiff.nets.compiled import compile_network
+
+        compile_network(policy.net)
     g = torch.Generator().manual_seed(0)
     for _ in range(args.calls):
         policy.predict(*inputs, generator=g)

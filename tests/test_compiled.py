@@ -46,6 +46,10 @@ def test_a_compiled_network_samples_the_eager_chunks_to_rounding(pair: tuple) ->
         torch.testing.assert_close(fast, slow, atol=1e-5, rtol=1e-5)
     with compiled.eager(policy.net):  # the eager methods are still there, bit for bit the twin's
         assert torch.equal(_chunk(policy, inputs), _chunk(twin, inputs))
+    # Another batch size: a new graph (the guards are skipped only for shapes compiled before), then the old one.
+    batch = tuple(torch.cat([t, 2 * t]) for t in inputs)
+    torch.testing.assert_close(_chunk(policy, batch), _chunk(twin, batch), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(_chunk(policy, inputs), _chunk(twin, inputs), atol=1e-5, rtol=1e-5)
 
 
 def test_training_autograd_and_changed_weights_run_the_network_eagerly(pair: tuple) -> None:

@@ -90,10 +90,10 @@ def format_table(rows: list[dict], machine: dict) -> str:
             f"load average {machine.get('load_average')}, "
             f"device {machine['device']}"
             + (f" ({machine['gpu']})" if machine.get("gpu") else ""))
-    columns = (f"{'what':<38} {'preset':<6} {'steps':>5} {'params':>10} {'min ms':>9} {'median ms':>10} {'p95 ms':>9}"
+    columns = (f"{'what':<42} {'preset':<6} {'steps':>5} {'params':>10} {'min ms':>9} {'median ms':>10} {'p95 ms':>9}"
                f" {'max ms':>9} {'calls':>6}")
     lines = [head, columns]
     for r in rows:
-        lines.append(f"{r['what']:<38} {r['preset']:<6} {r['steps']!s:>5} {r['params']:>10,} {r['min_ms']:>9.3f} "
+        lines.append(f"{r['what']:<42} {r['preset']:<6} {r['steps']!s:>5} {r['params']:>10,} {r['min_ms']:>9.3f} "
                      f"{r['median_ms']:>10.3f} {r['p95_ms']:>9.3f} {r['max_ms']:>9.3f} {r['calls']:>6}")
     return "\n".join(lines)

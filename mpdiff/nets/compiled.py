@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import torch.utils._pytree as pytree
 from torch import nn
 
 from mpdiff.errors import InputError
@@ -69,6 +70,7 @@ def _compiled(net: nn.Module, eager: Callable[..., Any]) -> Callable[..., Any]:
     graph = torch.compile(eager, dynamic=False)
     params = list(net.parameters())
     versions: list[int] = []  # the parameters' versions at the first compiled call
+    seen: set[tuple] = set()  # the input shapes compiled for
 
     @functools.wraps(eager)
     def call(*args: Any, **kwargs: Any) -> Any:
@@ -79,15 +81,22 @@ def _compiled(net: nn.Module, eager: Callable[..., Any]) -> Callable[..., Any]:
             versions.extend(now)
         elif now != versions:  # the frozen constants are stale
             return eager(*args, **kwargs)
+        shapes = tuple((t.shape, t.dtype, t.device) if isinstance(t, torch.Tensor) else t
+                       for t in pytree.tree_leaves((args, kwargs)))
+        # Dynamo's guards cost 0.2 ms a call here (paper MPD); for inputs shaped as before (checked above), the
+        # graph compiled for them is the one to run, so only the guards that tell cached graphs apart are run.
+        stance = torch.compiler.set_stance(skip_guard_eval_unsafe=True) if shapes in seen else contextlib.nullcontext()
         # packed.py's cached oneDNN weights are for eager calls; inductor packs its own.
-        with inductor_config.patch(INDUCTOR_OPTIONS), packed.unpacked():
+        with inductor_config.patch(INDUCTOR_OPTIONS), packed.unpacked(), stance:
             try:
-                return graph(*args, **kwargs)
+                out = graph(*args, **kwargs)
             except Exception as e:  # inductor's build errors are long; the first line says what failed
                 if _is_build_error(e):
                     raise InputError(f"--compile: inductor could not build the network: "
                                      f"{str(e).strip().splitlines()[0][:300]}") from e
                 raise
+        seen.add(shapes)
+        return out
 
     call.eager = eager  # type: ignore[attr-defined]
     return call
