@@ -9,7 +9,8 @@ one-step MPD student sampling in one call against two: POLICY mpd_cm), pick (a d
 draw against the steadiest of 2, 4 and 8: consistency.pick), shared (the pick's draws sharing one cross-attention
 memory against a copy of it for each draw: POLICY mpd_cm, pick 4), eval_mode (predict switching the policy to eval
 mode and back on every call against leaving a policy already in eval mode as it is), compiled (the network through
-inductor, nets/compiled.py, against the eager network; the first call compiles, 20-100 s). Prints the largest output
+inductor, nets/compiled.py, against the eager network; the first call compiles, 20-100 s). With POLICY mpd_cm it samples
+as `mpdiff distill` makes it (the steadiest of 4). Prints the largest output
 difference between the variants for the same noise and each variant's median and minimum in ms.
 """
 
@@ -23,6 +24,7 @@ import torch
 
 import mpdiff.policies.base as base
 import mpdiff.policies.consistency as consistency
+from mpdiff.distill import DISTILL_CONSISTENCY
 from mpdiff.nets import compiled, packed
 from mpdiff.nets.transformer import DecoderBlock
 from mpdiff.policies.registry import make_policy
@@ -106,7 +108,9 @@ def main() -> None:
     torch.manual_seed(0)
     overrides = ({"consistency.method": "direct", "consistency.sample_steps": 2} if args.change == "calls" else
                  {"consistency.method": "direct"} if args.change == "pick" else
-                 {"consistency.method": "direct", "consistency.pick": 4} if args.change == "shared" else None)
+                 {"consistency.method": "direct", "consistency.pick": 4} if args.change == "shared" else
+                 {f"consistency.{k}": v for k, v in DISTILL_CONSISTENCY.items()}
+                 if args.change == "compiled" and args.policy == "mpd_cm" else None)
     policy = make_policy(args.policy, 16, 4, args.preset, overrides).eval()
     obs, pos, vel = torch.randn(1, policy.config.t_obs, 16), torch.randn(1, 4), torch.randn(1, 4)
     switch = variants(args.change, policy)

@@ -52,6 +52,20 @@ def test_a_compiled_network_samples_the_eager_chunks_to_rounding(pair: tuple) ->
     torch.testing.assert_close(_chunk(policy, inputs), _chunk(twin, inputs), atol=1e-5, rtol=1e-5)
 
 
+def test_two_compiled_networks_of_one_class_keep_their_own_graphs_and_weights(pair: tuple) -> None:
+    policy, twin = pair
+    torch.manual_seed(7)
+    other, other_twin = make_policy("mpd", 16, 4, "tiny").eval(), make_policy("mpd", 16, 4, "tiny").eval()
+    other_twin.load_state_dict(other.state_dict())
+    assert compiled.compile_network(other.net)
+    torch._dynamo.utils.counters.clear()
+    inputs = _inputs(policy)
+    for _ in range(2):  # alternating: each runs the graph of its own frozen weights
+        torch.testing.assert_close(_chunk(other, inputs), _chunk(other_twin, inputs), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(_chunk(policy, inputs), _chunk(twin, inputs), atol=1e-5, rtol=1e-5)
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 2  # the new network's; policy's were cached
+
+
 def test_training_autograd_and_changed_weights_run_the_network_eagerly(pair: tuple) -> None:
     policy, twin = pair
     inputs = _inputs(policy)

@@ -3,8 +3,8 @@
 `compile_network(net)` replaces a denoising network's `condition` and `forward` (every network here has both,
 nets/conditions.py) by graphs that inductor compiles on their first call with
 
-- max-autotune: each matrix product is timed against inductor's own C++ GEMM templates, which at a dozen rows
-  split the weight's columns over both cores where MKL keeps to one (docs/experiments/latency.md);
+- max-autotune: each matrix product is timed against inductor's own C++ GEMM template, which at a dozen rows
+  won by 2-3x in its timings here (10 x 512 -> 128: 0.021 against MKL's 0.064 ms; docs/experiments/latency.md);
 - a C++ wrapper: the graph's kernels are called from generated C++, not from Python;
 - frozen weights: the parameters become constants, folded and pre-packed once.
 
@@ -26,6 +26,7 @@ import contextlib
 import functools
 import shutil
 import sysconfig
+import types
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -60,8 +61,19 @@ def compile_network(net: nn.Module) -> bool:
     if why:
         raise InputError(f"--compile: torch.compile's inductor needs a C++ compiler and the Python headers: {why}")
     for name in METHODS:
-        setattr(net, name, _compiled(net, getattr(net, name)))
+        setattr(net, name, _compiled(net, _own_code(getattr(net, name))))
     return True
+
+
+def _own_code(method: Callable[..., Any]) -> Callable[..., Any]:
+    """The bound method with a private copy of its code: dynamo keeps its compiled graphs (and its limit of 8
+    recompiles) per code object, and each network's graph holds its own frozen weights, so two networks of one
+    class in a process must not share one cache."""
+    func = method.__func__
+    copy = types.FunctionType(func.__code__.replace(), func.__globals__, func.__name__, func.__defaults__,
+                              func.__closure__)
+    copy.__kwdefaults__, copy.__doc__ = func.__kwdefaults__, func.__doc__
+    return types.MethodType(copy, method.__self__)
 
 
 def _compiled(net: nn.Module, eager: Callable[..., Any]) -> Callable[..., Any]:
