@@ -2,6 +2,7 @@
 frozen graph would be wrong, and a clear error where it cannot be built."""
 
 import json
+import threading
 
 import pytest
 import torch
@@ -50,6 +51,31 @@ def test_a_compiled_network_samples_the_eager_chunks_to_rounding(pair: tuple) ->
     batch = tuple(torch.cat([t, 2 * t]) for t in inputs)
     torch.testing.assert_close(_chunk(policy, batch), _chunk(twin, batch), atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(_chunk(policy, inputs), _chunk(twin, inputs), atol=1e-5, rtol=1e-5)
+
+
+def test_threads_sharing_a_compiled_network_get_the_eager_chunks(pair: tuple) -> None:
+    policy, twin = pair  # compiled for batch 1 and 2 by the test above (or here)
+    inputs = _inputs(policy)
+    batch = tuple(torch.cat([t, 2 * t]) for t in inputs)
+    expected = {1: _chunk(twin, inputs), 2: _chunk(twin, batch)}
+    with torch.no_grad():  # one more graph of `condition`: ordinary tensors outside inference mode
+        policy.net(torch.zeros(1, policy.config.t_pred, 4), torch.zeros(1), inputs[0])
+    errors = []
+
+    def work() -> None:
+        try:
+            for _ in range(3):
+                for size, args in ((1, inputs), (2, batch)):
+                    torch.testing.assert_close(_chunk(policy, args), expected[size], atol=1e-5, rtol=1e-5)
+        except Exception as e:  # noqa: BLE001 - reported below
+            errors.append(repr(e))
+
+    threads = [threading.Thread(target=work) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
 
 
 def test_two_compiled_networks_of_one_class_keep_their_own_graphs_and_weights(pair: tuple) -> None:

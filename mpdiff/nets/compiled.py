@@ -26,6 +26,7 @@ import contextlib
 import functools
 import shutil
 import sysconfig
+import threading
 import types
 from collections.abc import Callable
 from pathlib import Path
@@ -40,6 +41,7 @@ from mpdiff.nets import packed
 
 INDUCTOR_OPTIONS = {"max_autotune": True, "cpp_wrapper": True, "freezing": True}
 METHODS = ("condition", "forward")
+_LOCK = threading.RLock()
 
 
 def compiler_missing() -> str | None:
@@ -82,7 +84,7 @@ def _compiled(net: nn.Module, eager: Callable[..., Any]) -> Callable[..., Any]:
     graph = torch.compile(eager, dynamic=False)
     params = list(net.parameters())
     versions: list[int] = []  # the parameters' versions at the first compiled call
-    seen: set[tuple] = set()  # the input shapes compiled for
+    seen: set[tuple] = set()  # the inputs (shapes, modes) compiled for
 
     @functools.wraps(eager)
     def call(*args: Any, **kwargs: Any) -> Any:
@@ -93,21 +95,27 @@ def _compiled(net: nn.Module, eager: Callable[..., Any]) -> Callable[..., Any]:
             versions.extend(now)
         elif now != versions:  # the frozen constants are stale
             return eager(*args, **kwargs)
-        shapes = tuple((t.shape, t.dtype, t.device) if isinstance(t, torch.Tensor) else t
-                       for t in pytree.tree_leaves((args, kwargs)))
-        # Dynamo's guards cost 0.2 ms a call here (paper MPD); for inputs shaped as before (checked above), the
-        # graph compiled for them is the one to run, so only the guards that tell cached graphs apart are run.
-        stance = torch.compiler.set_stance(skip_guard_eval_unsafe=True) if shapes in seen else contextlib.nullcontext()
-        # packed.py's cached oneDNN weights are for eager calls; inductor packs its own.
-        with inductor_config.patch(INDUCTOR_OPTIONS), packed.unpacked(), stance:
-            try:
-                out = graph(*args, **kwargs)
-            except Exception as e:  # inductor's build errors are long; the first line says what failed
-                if _is_build_error(e):
-                    raise InputError(f"--compile: inductor could not build the network: "
-                                     f"{str(e).strip().splitlines()[0][:300]}") from e
-                raise
-        seen.add(shapes)
+        inputs = (torch.is_inference_mode_enabled(), torch.is_autocast_enabled("cpu"),
+                  *((t.shape, t.dtype, t.device, t.is_inference()) if isinstance(t, torch.Tensor) else t
+                    for t in pytree.tree_leaves((args, kwargs))))
+        # The stance and the config patch are global (set_stance takes effect when called), hence the lock:
+        # mpdiff serve plans for each client in its own thread.
+        with _LOCK:
+            # Dynamo's guards cost 0.2 ms a call here (paper MPD). While this network has one graph and the inputs
+            # are those it was compiled for, that graph is the one to run: no guards. With several graphs dynamo
+            # picks by its guards (skipping some of them proved wrong across threads).
+            stance = (torch.compiler.set_stance(skip_guard_eval_unsafe=True) if seen == {inputs}
+                      else contextlib.nullcontext())
+            # packed.py's cached oneDNN weights are for eager calls; inductor packs its own.
+            with inductor_config.patch(INDUCTOR_OPTIONS), packed.unpacked(), stance:
+                try:
+                    out = graph(*args, **kwargs)
+                except Exception as e:  # inductor's build errors are long; the first line says what failed
+                    if _is_build_error(e):
+                        raise InputError(f"--compile: inductor could not build the network: "
+                                         f"{str(e).strip().splitlines()[0][:300]}") from e
+                    raise
+            seen.add(inputs)
         return out
 
     call.eager = eager  # type: ignore[attr-defined]
