@@ -37,7 +37,6 @@ import torch.utils._pytree as pytree
 from torch import nn
 
 from mpdiff.errors import InputError
-from mpdiff.nets import packed
 
 INDUCTOR_OPTIONS = {"max_autotune": True, "cpp_wrapper": True, "freezing": True}
 METHODS = ("condition", "forward")
@@ -106,8 +105,7 @@ def _compiled(net: nn.Module, eager: Callable[..., Any]) -> Callable[..., Any]:
             # picks by its guards (skipping some of them proved wrong across threads).
             stance = (torch.compiler.set_stance(skip_guard_eval_unsafe=True) if seen == {inputs}
                       else contextlib.nullcontext())
-            # packed.py's cached oneDNN weights are for eager calls; inductor packs its own.
-            with inductor_config.patch(INDUCTOR_OPTIONS), packed.unpacked(), stance:
+            with inductor_config.patch(INDUCTOR_OPTIONS), stance:
                 try:
                     out = graph(*args, **kwargs)
                 except Exception as e:  # inductor's build errors are long; the first line says what failed
