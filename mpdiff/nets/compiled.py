@@ -9,7 +9,7 @@ nets/conditions.py) by graphs that inductor compiles on their first call with
 - frozen weights: the parameters become constants, folded and pre-packed once.
 
 Same maths, other rounding (about 1e-6 on a chunk; `tests/test_compiled.py`). Measured at batch 1 on 2 cores,
-interleaved with the eager network: paper MPD, BESO and DP-T 2.1-2.3x faster (latency.md). The price is the
+interleaved with the eager network: paper MPD, BESO and DP-T 1.9-2.3x faster (latency.md). The price is the
 first call of each shape: 20-100 s to compile (inductor keeps its kernels in its cache directory, so a second
 process compiles faster), and inductor needs a C++ compiler and the Python headers. Networks with convolutions
 (the U-Nets) stay eager: inductor's convolutions measured 1.9x slower than packed.py's (DP-C paper 497 against
